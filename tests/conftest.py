@@ -1,0 +1,74 @@
+"""Shared test harness.
+
+* Four simulated CPU devices are configured before JAX starts, so multi-device code can be tested
+  on this machine; single-device code keeps running on ``jax.devices()[0]`` unchanged.
+* NaN/Inf debugging is on for every test (``jax_debug_nans`` / ``jax_debug_infs``); a test that
+  deliberately produces non-finite values opts out with ``@pytest.mark.allow_nonfinite``.
+* ``key`` hands out a fresh PRNG key per test (derived from the test's node id, so reruns are
+  reproducible), ``make_key`` hands out as many as a test needs.
+* ``real_data`` points at ``../shared/data/real`` and skips the test with a clear message where
+  it is absent.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pathlib
+
+# Must happen before jax initialises its backends.
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_force_host_platform_device_count" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=4").strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+REAL_DATA = pathlib.Path(os.environ.get("GEOADAPT_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "allow_nonfinite: test produces NaN/Inf on purpose")
+    config.addinivalue_line("markers", "multidevice: needs the 4 simulated CPU devices")
+
+
+@pytest.fixture(autouse=True)
+def _debug_nonfinite(request):
+    if request.node.get_closest_marker("allow_nonfinite"):
+        yield
+        return
+    with jax.debug_nans(True), jax.debug_infs(True):
+        yield
+
+
+@pytest.fixture
+def key(request):
+    """A fresh PRNG key, deterministic per test."""
+    seed = int.from_bytes(hashlib.sha256(request.node.nodeid.encode()).digest()[:4], "little")
+    return jax.random.key(seed)
+
+
+@pytest.fixture
+def make_key(key):
+    """``make_key()`` returns a new independent key on every call within the test."""
+    counter = iter(range(1 << 30))
+    return lambda: jax.random.fold_in(key, next(counter))
+
+
+@pytest.fixture
+def cpu_devices():
+    """The simulated CPU devices (4); skips if the backend could not provide them."""
+    devs = jax.devices("cpu")
+    if len(devs) < 4:
+        pytest.skip(f"needs 4 simulated CPU devices, have {len(devs)} (XLA_FLAGS set too late?)")
+    return devs[:4]
+
+
+@pytest.fixture(scope="session")
+def real_data():
+    """Path to ../shared/data/real; skips where it is absent."""
+    if not REAL_DATA.is_dir():
+        pytest.skip(f"real scans not found at {REAL_DATA} (expected ../shared/data/real beside the repo)")
+    return REAL_DATA
