@@ -1,0 +1,657 @@
+"""Readers (and a few writers) of the on-disk scan and pose formats of every benchmark dataset.
+
+Host-side numpy only: no JAX here. Scans come back as ``np.ndarray [n, 4] float32`` (x, y, z in
+metres in the sensor frame, intensity) or ``[n, 3]`` where a format has no intensity; poses as
+``T_world_sensor [S, 4, 4] float64`` with their timestamps. Every malformed input raises
+``DataFormatError`` naming the file, what was expected and what was seen; nothing is silently
+guessed. Non-finite points are dropped (counted, with a logged warning) or raised on, by option.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pathlib
+import re
+import threading
+
+import numpy as np
+
+from geoadapt_jax.ops.se3 import se3_from_quaternion, se3_from_rpy, se3_invert
+
+__all__ = [
+    "DataFormatError",
+    "MULRAN_T_BASE_LIDAR",
+    "associate_nearest",
+    "lzf_decompress",
+    "nonfinite_dropped_count",
+    "read_alita_pose",
+    "read_kitti_bin",
+    "read_kitti_poses",
+    "read_kitti_times",
+    "read_mulran_bin",
+    "read_mulran_poses",
+    "read_nclt_bin",
+    "read_nclt_poses",
+    "read_npy_scan",
+    "read_pcd",
+    "read_ply",
+    "read_scan",
+    "read_wild_places_poses",
+    "write_kitti_bin",
+    "write_kitti_poses",
+    "write_kitti_times",
+    "write_pcd",
+    "write_wild_places_poses",
+]
+
+log = logging.getLogger(__name__)
+
+PathLike = str | os.PathLike
+
+
+class DataFormatError(ValueError):
+    """A dataset file is missing, truncated or not in the expected format."""
+
+
+# --------------------------------------------------------------------------------------------
+# Shared helpers
+
+_nonfinite_lock = threading.Lock()
+_nonfinite_total = 0
+
+
+def nonfinite_dropped_count(reset: bool = False) -> int:
+    """Total number of non-finite points dropped by the scan readers in this process so far."""
+    global _nonfinite_total
+    with _nonfinite_lock:
+        total = _nonfinite_total
+        if reset:
+            _nonfinite_total = 0
+    return total
+
+
+def _existing(path: PathLike, what: str) -> pathlib.Path:
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise DataFormatError(f"{p}: {what} not found (expected a file at this path)")
+    return p
+
+
+def _finish_scan(points: np.ndarray, path: pathlib.Path, on_nonfinite: str) -> np.ndarray:
+    """Drops (or raises on) non-finite rows and rejects empty scans."""
+    global _nonfinite_total
+    if on_nonfinite not in ("drop", "raise"):
+        raise ValueError(f"on_nonfinite must be 'drop' or 'raise', got {on_nonfinite!r}")
+    finite = np.isfinite(points).all(axis=1)
+    bad = int(points.shape[0] - finite.sum())
+    if bad:
+        if on_nonfinite == "raise":
+            raise DataFormatError(f"{path}: expected finite points, found {bad} non-finite of {points.shape[0]}")
+        log.warning("%s: dropped %d non-finite points of %d", path, bad, points.shape[0])
+        with _nonfinite_lock:
+            _nonfinite_total += bad
+        points = points[finite]
+    if points.shape[0] == 0:
+        raise DataFormatError(f"{path}: expected at least one point, the scan is empty")
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def _check_count(path: pathlib.Path, n: int, expected_count: int | None, what: str) -> None:
+    if expected_count is not None and n != int(expected_count):
+        raise DataFormatError(f"{path}: expected {expected_count} {what}, found {n}")
+
+
+def _numeric_rows(path: pathlib.Path, ncols: int, what: str, *, skip_header: bool = False) -> np.ndarray:
+    """Rows of a comma- or whitespace-separated numeric text file as [S, ncols] float64."""
+    rows = []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            line = line.strip()
+            if not line or (skip_header and lineno == 1):
+                continue
+            parts = [s for s in re.split(r"[,\s]+", line) if s]
+            if len(parts) != ncols:
+                raise DataFormatError(f"{path}:{lineno}: expected {ncols} numbers per line ({what}), saw {len(parts)}")
+            try:
+                rows.append([float(s) for s in parts])
+            except ValueError as e:
+                raise DataFormatError(f"{path}:{lineno}: expected numbers ({what}), saw {line[:80]!r}") from e
+    if not rows:
+        raise DataFormatError(f"{path}: expected at least one line of {what}, the file is empty")
+    return np.asarray(rows, np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# Binary scans
+
+
+def _read_records(path: PathLike, dtype: np.dtype, what: str) -> tuple[pathlib.Path, np.ndarray]:
+    p = _existing(path, what)
+    size = p.stat().st_size
+    if size % dtype.itemsize:
+        raise DataFormatError(
+            f"{p}: expected a whole number of {dtype.itemsize}-byte records ({what}), file has {size} bytes"
+        )
+    return p, np.fromfile(p, dtype=dtype)
+
+
+def read_kitti_bin(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """KITTI / MulRan / Wild-Places v3 ``.bin``: float32 records x, y, z, reflectance -> [n, 4] float32."""
+    p, raw = _read_records(path, np.dtype(("<f4", (4,))), "KITTI-style float32 x, y, z, intensity scan")
+    return _finish_scan(raw.reshape(-1, 4), p, on_nonfinite)
+
+
+def read_mulran_bin(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """MulRan Ouster ``.bin`` (same layout as KITTI) -> [n, 4] float32."""
+    return read_kitti_bin(path, on_nonfinite=on_nonfinite)
+
+
+_NCLT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
+
+
+def read_nclt_bin(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """NCLT ``velodyne_sync`` ``.bin``: 8-byte ``<HHHBB`` records -> [n, 4] float32.
+
+    x, y, z in metres (raw * 0.005 - 100, Velodyne frame); intensity 0..255 as float; the laser
+    id byte is discarded.
+    """
+    p, raw = _read_records(path, _NCLT_DTYPE, "NCLT <HHHBB x, y, z, intensity, laser")
+    out = np.empty((raw.shape[0], 4), np.float32)
+    for c, name in enumerate("xyz"):
+        out[:, c] = raw[name].astype(np.float32) * np.float32(0.005) - np.float32(100.0)
+    out[:, 3] = raw["i"]
+    return _finish_scan(out, p, on_nonfinite)
+
+
+def write_kitti_bin(path: PathLike, points: np.ndarray) -> None:
+    """Writes [n, 4] (or [n, 3], intensity 0) points as KITTI float32 records."""
+    pts = np.asarray(points, np.float32)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"write_kitti_bin: points must be [n, 3] or [n, 4], got shape {pts.shape}")
+    if pts.shape[1] == 3:
+        pts = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    pts.astype("<f4").tofile(path)
+
+
+# --------------------------------------------------------------------------------------------
+# PCD
+
+
+def lzf_decompress(data: bytes, expected_size: int) -> bytes:
+    """Decompresses an LZF stream (the codec of PCD ``binary_compressed``).
+
+    Control byte c < 32: a literal run of c + 1 bytes follows. Otherwise a back reference of
+    length (c >> 5) + 2 (7 means "plus the next byte") at distance ((c & 31) << 8 | next) + 1.
+    Runs are copied as slices; an overlapping reference is a repeated pattern, built by tiling.
+    """
+    out = bytearray(expected_size)
+    n = len(data)
+    ip = op = 0
+    try:
+        while ip < n:
+            ctrl = data[ip]
+            ip += 1
+            if ctrl < 32:
+                length = ctrl + 1
+                if ip + length > n or op + length > expected_size:
+                    raise DataFormatError(f"literal run of {length} bytes overruns the stream at byte {ip}")
+                out[op : op + length] = data[ip : ip + length]
+                ip += length
+                op += length
+                continue
+            length = ctrl >> 5
+            if length == 7:
+                length += data[ip]
+                ip += 1
+            ref = op - ((ctrl & 0x1F) << 8) - data[ip] - 1
+            ip += 1
+            length += 2
+            if ref < 0 or op + length > expected_size:
+                raise DataFormatError(f"back reference (distance {op - ref}, length {length}) out of range at byte {ip}")
+            if ref + length <= op:
+                out[op : op + length] = out[ref : ref + length]
+            else:
+                pattern = bytes(out[ref:op])
+                out[op : op + length] = (pattern * (length // len(pattern) + 1))[:length]
+            op += length
+    except IndexError as e:
+        raise DataFormatError(f"LZF stream truncated at byte {ip} of {n}") from e
+    if op != expected_size:
+        raise DataFormatError(f"LZF stream decodes to {op} bytes, header says {expected_size}")
+    return bytes(out)
+
+
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}  # fmt: skip
+
+
+def _parse_pcd_header(p: pathlib.Path, buf: bytes) -> tuple[dict, int]:
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        end = buf.find(b"\n", pos)
+        if end < 0:
+            raise DataFormatError(f"{p}: PCD header ends before a DATA line (saw keys {sorted(header)})")
+        try:
+            line = buf[pos:end].decode("ascii").strip()
+        except UnicodeDecodeError as e:
+            raise DataFormatError(f"{p}: expected an ASCII PCD header, saw binary bytes at offset {pos}") from e
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        header[key.upper()] = vals
+        if key.upper() == "DATA":
+            break
+    for req in ("FIELDS", "SIZE", "TYPE", "DATA"):
+        if req not in header:
+            raise DataFormatError(f"{p}: PCD header lacks {req} (saw {sorted(header)})")
+    return header, pos
+
+
+def read_pcd(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """PCD v0.7 (``ascii``, ``binary``, ``binary_compressed``) -> [n, 3] or [n, 4] float32.
+
+    Returns x, y, z, plus ``intensity`` as a 4th column when the file has that field; other
+    fields (rgb, normals, ...) are ignored.
+    """
+    p = _existing(path, "PCD point cloud")
+    buf = p.read_bytes()
+    header, offset = _parse_pcd_header(p, buf)
+    fields, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if not (len(fields) == len(sizes) == len(types) == len(counts)):
+        raise DataFormatError(
+            f"{p}: PCD FIELDS/SIZE/TYPE/COUNT lengths differ: {len(fields)}/{len(sizes)}/{len(types)}/{len(counts)}"
+        )
+    try:
+        sizes_i, counts_i = [int(s) for s in sizes], [int(c) for c in counts]
+        dtypes = [np.dtype("<" + _PCD_TYPES[(t.upper(), s)]) for t, s in zip(types, sizes_i)]
+        if "POINTS" in header:
+            n = int(header["POINTS"][0])
+        else:
+            n = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
+    except (KeyError, ValueError, IndexError) as e:
+        raise DataFormatError(f"{p}: bad PCD header values (SIZE {sizes}, TYPE {types}, COUNT {counts}): {e}") from e
+    missing = [f for f in "xyz" if f not in fields]
+    if missing:
+        raise DataFormatError(f"{p}: expected PCD fields x, y, z, saw {fields}")
+    want = ["x", "y", "z"] + (["intensity"] if "intensity" in fields else [])
+    # Unique names so repeated padding fields ("_") still form a valid structured dtype.
+    names = [f"{f}__{i}" for i, f in enumerate(fields)]
+    col = {f: names[i] for i, f in enumerate(fields) if f in want}
+    rec = np.dtype([(nm, dt, (c,)) if c > 1 else (nm, dt) for nm, dt, c in zip(names, dtypes, counts_i)])
+    mode = header["DATA"][0].lower() if header["DATA"] else ""
+    body = buf[offset:]
+    if mode == "ascii":
+        try:
+            vals = np.array(body.decode("ascii").split(), dtype=np.float64)
+        except ValueError as e:
+            raise DataFormatError(f"{p}: PCD ascii data is not numeric: {e}") from e
+        width = sum(counts_i)
+        if vals.size != n * width:
+            raise DataFormatError(f"{p}: expected {n} points x {width} values of ascii data, saw {vals.size} values")
+        vals = vals.reshape(n, width)
+        starts = np.cumsum([0] + counts_i)
+        out = np.stack([vals[:, starts[fields.index(f)]] for f in want], axis=1)
+    elif mode == "binary":
+        if len(body) < n * rec.itemsize:
+            raise DataFormatError(f"{p}: expected {n * rec.itemsize} bytes of binary PCD data, saw {len(body)}")
+        arr = np.frombuffer(body, dtype=rec, count=n)
+        out = np.stack([arr[col[f]] for f in want], axis=1)
+    elif mode == "binary_compressed":
+        if len(body) < 8:
+            raise DataFormatError(f"{p}: binary_compressed PCD lacks its 8-byte size header")
+        csize, usize = (int(v) for v in np.frombuffer(body[:8], "<u4"))
+        if len(body) < 8 + csize:
+            raise DataFormatError(f"{p}: expected {csize} bytes of compressed PCD data, saw {len(body) - 8}")
+        if usize != n * rec.itemsize:
+            raise DataFormatError(f"{p}: uncompressed size {usize} != {n} points x {rec.itemsize} bytes")
+        try:
+            raw = lzf_decompress(body[8 : 8 + csize], usize)
+        except DataFormatError as e:
+            raise DataFormatError(f"{p}: bad binary_compressed data: {e}") from e
+        # binary_compressed stores each field as one contiguous column (all points, then the next).
+        cols, start = {}, 0
+        for nm, dt, c in zip(names, dtypes, counts_i):
+            nbytes = n * dt.itemsize * c
+            cols[nm] = np.frombuffer(raw, dtype=dt, count=n * c, offset=start).reshape(n, c)[:, 0]
+            start += nbytes
+        out = np.stack([cols[col[f]] for f in want], axis=1)
+    else:
+        raise DataFormatError(f"{p}: expected DATA ascii, binary or binary_compressed, saw {header['DATA']}")
+    return _finish_scan(out.astype(np.float32), p, on_nonfinite)
+
+
+def write_pcd(path: PathLike, points: np.ndarray, binary: bool = True) -> None:
+    """Writes [n, 3] (x y z) or [n, 4] (x y z intensity) float32 points as PCD v0.7 ascii/binary."""
+    pts = np.asarray(points, np.float32)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"write_pcd: points must be [n, 3] or [n, 4], got shape {pts.shape}")
+    names = ["x", "y", "z", "intensity"][: pts.shape[1]]
+    k, n = len(names), pts.shape[0]
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+        f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
+        f"COUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
+        f"DATA {'binary' if binary else 'ascii'}\n"
+    )
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        if binary:
+            f.write(pts.astype("<f4").tobytes())
+        else:
+            np.savetxt(f, pts, fmt="%.8g")
+
+
+# --------------------------------------------------------------------------------------------
+# PLY, NPY and dispatch
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
+              "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
+              "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}  # fmt: skip
+
+
+def read_ply(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """PLY (ascii / binary little or big endian) vertices -> [n, 3] or [n, 4] float32.
+
+    The vertex element must come first and have scalar properties x, y, z (and optionally
+    intensity, returned as a 4th column).
+    """
+    p = _existing(path, "PLY point cloud")
+    buf = p.read_bytes()
+    if not buf.startswith(b"ply"):
+        raise DataFormatError(f"{p}: expected a PLY file starting with 'ply', saw {buf[:8]!r}")
+    end = buf.find(b"end_header")
+    if end < 0:
+        raise DataFormatError(f"{p}: PLY header has no end_header line")
+    lines = buf[:end].decode("ascii", "replace").splitlines()
+    body = buf[buf.index(b"\n", end) + 1 :]
+    fmt, n, props, element = None, None, [], None
+    for line in lines[1:]:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "element":
+            if element == "vertex":
+                break  # later elements follow the vertex block; not needed
+            element = parts[1]
+            if element != "vertex":
+                raise DataFormatError(f"{p}: expected the vertex element first, saw element {element!r}")
+            n = int(parts[2])
+        elif parts[0] == "property" and element == "vertex":
+            if parts[1] == "list" or parts[1] not in _PLY_TYPES:
+                raise DataFormatError(f"{p}: unsupported vertex property {' '.join(parts[1:])!r}")
+            props.append((parts[2], _PLY_TYPES[parts[1]]))
+    names = [nm for nm, _ in props]
+    if n is None or not {"x", "y", "z"} <= set(names):
+        raise DataFormatError(f"{p}: expected a vertex element with x, y, z, saw properties {names}")
+    want = ["x", "y", "z"] + (["intensity"] if "intensity" in names else [])
+    if fmt == "ascii":
+        vals = np.array(body.decode("ascii").split()[: n * len(props)], dtype=np.float64)
+        if vals.size != n * len(props):
+            raise DataFormatError(f"{p}: expected {n} vertices x {len(props)} values, saw {vals.size} values")
+        vals = vals.reshape(n, len(props))
+        out = np.stack([vals[:, names.index(f)] for f in want], axis=1)
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        order = "<" if fmt == "binary_little_endian" else ">"
+        rec = np.dtype([(nm, order + dt) for nm, dt in props])
+        if len(body) < n * rec.itemsize:
+            raise DataFormatError(f"{p}: expected {n * rec.itemsize} bytes of vertex data, saw {len(body)}")
+        arr = np.frombuffer(body, dtype=rec, count=n)
+        out = np.stack([arr[f] for f in want], axis=1)
+    else:
+        raise DataFormatError(f"{p}: expected PLY format ascii or binary_*_endian, saw {fmt!r}")
+    return _finish_scan(out.astype(np.float32), p, on_nonfinite)
+
+
+def read_npy_scan(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
+    """``.npy`` array [n, >= 3] -> [n, 3] or [n, 4] float32 (x, y, z, and column 3 if present)."""
+    p = _existing(path, "NPY point cloud")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except ValueError as e:
+        raise DataFormatError(f"{p}: not a plain .npy array: {e}") from e
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise DataFormatError(f"{p}: expected an [n, 3+] point array, saw shape {arr.shape}")
+    return _finish_scan(arr[:, :4].astype(np.float32), p, on_nonfinite)
+
+
+def read_scan(path: PathLike, *, bin_format: str = "kitti", on_nonfinite: str = "drop") -> np.ndarray:
+    """Any supported scan file -> [n, 4] float32 (x, y, z, intensity; 0 where a format has none).
+
+    Dispatches on the suffix: ``.bin`` (``bin_format`` 'kitti' for float32 x4 records as in
+    KITTI/MulRan/Wild-Places v3, or 'nclt'), ``.pcd``, ``.ply``, ``.npy``.
+    """
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix == ".bin":
+        readers = {"kitti": read_kitti_bin, "mulran": read_mulran_bin, "nclt": read_nclt_bin}
+        if bin_format not in readers:
+            raise ValueError(f"read_scan: bin_format must be one of {sorted(readers)}, got {bin_format!r}")
+        pts = readers[bin_format](path, on_nonfinite=on_nonfinite)
+    elif suffix in (".pcd", ".ply", ".npy"):
+        pts = {".pcd": read_pcd, ".ply": read_ply, ".npy": read_npy_scan}[suffix](path, on_nonfinite=on_nonfinite)
+    else:
+        raise DataFormatError(f"{path}: expected a scan with suffix .bin, .pcd, .ply or .npy, saw {suffix!r}")
+    if pts.shape[1] == 3:
+        pts = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
+    return pts
+
+
+# --------------------------------------------------------------------------------------------
+# Poses
+
+
+def _rows_to_T(rows12: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (rows12.shape[0], 1, 1))
+    T[:, :3, :] = rows12.reshape(-1, 3, 4)
+    return T
+
+
+def _read_kitti_tr(calib_path: PathLike) -> np.ndarray:
+    p = _existing(calib_path, "KITTI calib.txt")
+    for line in p.read_text().splitlines():
+        if line.startswith("Tr:"):
+            try:
+                vals = np.array([float(v) for v in line[3:].split()], np.float64)
+            except ValueError as e:
+                raise DataFormatError(f"{p}: expected 12 numbers on the Tr: line, saw {line[:80]!r}") from e
+            if vals.size != 12 or not np.isfinite(vals).all():
+                raise DataFormatError(f"{p}: expected 12 finite numbers on the Tr: line, saw {vals.size}: {line[:80]!r}")
+            T = _rows_to_T(vals[None])[0]
+            if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+                raise DataFormatError(f"{p}: the Tr: rotation is not orthonormal")
+            return T
+    raise DataFormatError(f"{p}: expected a 'Tr:' line (velodyne -> cam0) in the calibration file, found none")
+
+
+def read_kitti_poses(poses_path: PathLike, calib_path: PathLike, *, expected_count: int | None = None) -> np.ndarray:
+    """KITTI ``poses.txt`` + ``calib.txt`` -> T_world_velo [S, 4, 4] float64.
+
+    Each line of ``poses.txt`` is the row-major 3x4 pose of cam0 in the first cam0 frame;
+    ``T_world_velo = T_world_cam0 @ Tr``, with ``Tr`` (velodyne -> cam0) from the ``Tr:`` line.
+    """
+    p = _existing(poses_path, "KITTI poses.txt")
+    tr = _read_kitti_tr(calib_path)
+    rows = _numeric_rows(p, 12, "row-major 3x4 cam0 pose")
+    _check_count(p, rows.shape[0], expected_count, "poses (one per scan)")
+    return _rows_to_T(rows) @ tr
+
+
+def read_kitti_times(path: PathLike, *, expected_count: int | None = None) -> np.ndarray:
+    """KITTI ``times.txt`` (one time in seconds a line) -> [S] float64."""
+    p = _existing(path, "KITTI times.txt")
+    t = _numeric_rows(p, 1, "time in seconds")[:, 0]
+    _check_count(p, t.shape[0], expected_count, "timestamps (one per scan)")
+    return t
+
+
+def write_kitti_poses(poses_path: PathLike, calib_path: PathLike, poses: np.ndarray, tr: np.ndarray | None = None) -> None:
+    """Writes T_world_velo [S, 4, 4] as KITTI cam0 poses (``T_world_velo @ inv(Tr)``) plus a calib.txt
+    whose ``Tr:`` line is ``tr`` (identity if None), so ``read_kitti_poses`` returns ``poses``."""
+    poses = np.asarray(poses, np.float64)
+    tr = np.eye(4) if tr is None else np.asarray(tr, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or tr.shape != (4, 4):
+        raise ValueError(f"write_kitti_poses: expected poses [S, 4, 4] and tr [4, 4], got {poses.shape} and {tr.shape}")
+    cam = poses @ se3_invert(tr)
+    for fp in (poses_path, calib_path):
+        pathlib.Path(fp).parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(poses_path, cam[:, :3, :].reshape(-1, 12), fmt="%.12e")
+    with open(calib_path, "w") as f:
+        f.write("Tr: " + " ".join(f"{v:.12e}" for v in tr[:3, :].ravel()) + "\n")
+
+
+def write_kitti_times(path: PathLike, times: np.ndarray) -> None:
+    """Writes [S] times in seconds, one a line."""
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.asarray(times, np.float64).reshape(-1), fmt="%.6e")
+
+
+# Base -> Ouster extrinsic of the MulRan platform (about Rz(180 deg) and the lever arm in metres).
+MULRAN_T_BASE_LIDAR = se3_from_rpy(0.0, 0.0, np.pi, np.array([1.7042, -0.0210, 1.8047]))
+
+
+def read_mulran_poses(
+    csv_path: PathLike, *, expected_count: int | None = None, to_lidar: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """MulRan ``global_pose.csv`` (no header; ts_ns, then row-major 3x4 [R|t]) ->
+    (ts_ns [S] int64, T_world_base [S, 4, 4] float64).
+
+    ``to_lidar=True`` returns T_world_lidar = T_world_base @ ``MULRAN_T_BASE_LIDAR`` instead.
+    Timestamps are parsed as integers: nanoseconds since the epoch exceed float64 precision.
+    """
+    p = _existing(csv_path, "MulRan global_pose.csv")
+    ts, rows = [], []
+    with open(p) as f:
+        for lineno, line in enumerate(f, 1):
+            parts = [s for s in re.split(r"[,\s]+", line.strip()) if s]
+            if not parts:
+                continue
+            if len(parts) != 13:
+                raise DataFormatError(f"{p}:{lineno}: expected 13 columns (ts_ns + 3x4 pose), saw {len(parts)}")
+            try:
+                ts.append(int(parts[0]))
+                rows.append([float(v) for v in parts[1:]])
+            except ValueError as e:
+                raise DataFormatError(f"{p}:{lineno}: expected an integer ts_ns and 12 numbers, saw {line[:80]!r}") from e
+    if not ts:
+        raise DataFormatError(f"{p}: expected at least one pose line, the file is empty")
+    _check_count(p, len(ts), expected_count, "poses")
+    T = _rows_to_T(np.asarray(rows, np.float64))
+    if to_lidar:
+        T = T @ MULRAN_T_BASE_LIDAR
+    return np.asarray(ts, np.int64), T
+
+
+def associate_nearest(scan_ts: np.ndarray, pose_ts: np.ndarray, max_dt) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-timestamp association of scans to poses.
+
+    Args:
+      scan_ts: [n] timestamps of the scans.
+      pose_ts: [S] timestamps of the poses (any order), same unit as ``scan_ts``.
+      max_dt: largest accepted |scan_ts - pose_ts|, same unit.
+
+    Returns:
+      idx: [n] int64 index into ``pose_ts`` of the nearest pose.
+      ok: [n] bool, False where the nearest pose is more than ``max_dt`` away.
+    """
+    scan_ts, pose_ts = np.asarray(scan_ts), np.asarray(pose_ts)
+    if pose_ts.size == 0:
+        raise ValueError("associate_nearest: pose_ts is empty")
+    order = np.argsort(pose_ts, kind="stable")
+    sorted_ts = pose_ts[order]
+    right = np.clip(np.searchsorted(sorted_ts, scan_ts), 0, len(sorted_ts) - 1)
+    left = np.clip(right - 1, 0, len(sorted_ts) - 1)
+    # Differences in the input dtype (int64 ns stay exact), compared as absolute values.
+    d_left = np.abs(scan_ts - sorted_ts[left])
+    d_right = np.abs(sorted_ts[right] - scan_ts)
+    pick = np.where(d_left <= d_right, left, right)
+    dt = np.minimum(d_left, d_right)
+    return order[pick].astype(np.int64), dt <= max_dt
+
+
+_TIME_NAMES = ("timestamp", "%time", "time", "#timestamp", "# timestamp")
+
+
+def read_wild_places_poses(csv_path: PathLike, *, expected_count: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Wild-Places poses -> (timestamps [S] float64 seconds, T_world_sensor [S, 4, 4] float64).
+
+    v2 ``poses_aligned.csv`` (header ``timestamp,x,y,z,qx,qy,qz,qw``) and v3 ``submap_poses.csv``
+    (header ``%time,x,y,z,qx,qy,qz,qw``); a header row is detected and its names locate the
+    columns; without a header the column order above is assumed. Quaternions are scalar-last.
+    """
+    p = _existing(csv_path, "Wild-Places pose CSV")
+    with open(p) as f:
+        first = f.readline().strip()
+    cols = [c.strip().lower() for c in first.split(",")]
+    has_header = bool(cols) and not re.match(r"^[-+0-9.eE]+$", cols[0] or "x")
+    names = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    if has_header:
+        lookup = {("t" if c in _TIME_NAMES else c): i for i, c in enumerate(cols)}
+        missing = [nm for nm in names if nm not in lookup]
+        if missing:
+            raise DataFormatError(f"{p}: expected header columns timestamp|%time,x,y,z,qx,qy,qz,qw, saw {first!r}")
+        pick = [lookup[nm] for nm in names]
+        rows = _numeric_rows(p, len(cols), "Wild-Places pose", skip_header=True)[:, pick]
+    else:
+        rows = _numeric_rows(p, 8, "timestamp,x,y,z,qx,qy,qz,qw")
+    _check_count(p, rows.shape[0], expected_count, "poses")
+    if not np.isfinite(rows).all():
+        raise DataFormatError(f"{p}: expected finite pose values, found non-finite rows")
+    return rows[:, 0].copy(), se3_from_quaternion(rows[:, 4:8], rows[:, 1:4])
+
+
+def write_wild_places_poses(csv_path: PathLike, timestamps: np.ndarray, poses: np.ndarray) -> None:
+    """Writes a v2 ``poses_aligned.csv`` (timestamp,x,y,z,qx,qy,qz,qw) from T_world_sensor [S, 4, 4]."""
+    from scipy.spatial.transform import Rotation
+
+    poses = np.asarray(poses, np.float64)
+    ts = np.asarray(timestamps, np.float64).reshape(-1)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] != ts.shape[0]:
+        raise ValueError(f"write_wild_places_poses: expected poses [S, 4, 4] with S = {ts.shape[0]}, got {poses.shape}")
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    table = np.concatenate([ts[:, None], poses[:, :3, 3], q], axis=1)
+    pathlib.Path(csv_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(csv_path, "w") as f:
+        f.write("timestamp,x,y,z,qx,qy,qz,qw\n")
+        for r in table:
+            f.write(f"{r[0]:.6f}," + ",".join(f"{v:.10g}" for v in r[1:]) + "\n")
+
+
+def read_nclt_poses(csv_path: PathLike, *, expected_count: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """NCLT ``groundtruth_<date>.csv`` (no header: utime, x, y, z, roll, pitch, heading) ->
+    (utime [S] int64 microseconds, T_world_body [S, 4, 4] float64).
+
+    The world frame is NCLT's local NED frame (x north, y east, z down), the pose that of the
+    Segway body; R = Rz(heading) Ry(pitch) Rx(roll). Rows with non-finite values (the files
+    start with some) are dropped with a warning; ``expected_count`` applies to the rows kept.
+    """
+    p = _existing(csv_path, "NCLT ground-truth CSV")
+    rows = _numeric_rows(p, 7, "utime,x,y,z,roll,pitch,heading")
+    finite = np.isfinite(rows).all(axis=1)
+    if not finite.all():
+        log.warning("%s: dropped %d ground-truth rows with non-finite values", p, int((~finite).sum()))
+        rows = rows[finite]
+    if rows.shape[0] == 0:
+        raise DataFormatError(f"{p}: expected finite ground-truth rows, every row has non-finite values")
+    _check_count(p, rows.shape[0], expected_count, "poses")
+    # utime (~1.3e15 us) is exactly representable in float64 (< 2**53).
+    return rows[:, 0].astype(np.int64), se3_from_rpy(rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 1:4])
+
+
+def read_alita_pose(npy_path: PathLike) -> tuple[np.ndarray, float]:
+    """ALITA per-scan pose ``.npy`` (x, y, z, roll, pitch, yaw [scipy 'xyz', radians], timestamp)
+    -> (T_world_sensor [4, 4] float64, timestamp)."""
+    p = _existing(npy_path, "ALITA pose .npy")
+    try:
+        v = np.asarray(np.load(p, allow_pickle=False), np.float64).reshape(-1)
+    except ValueError as e:
+        raise DataFormatError(f"{p}: expected a numeric .npy of 7 values, could not read it: {e}") from e
+    if v.size != 7 or not np.isfinite(v).all():
+        raise DataFormatError(f"{p}: expected 7 finite values (x, y, z, roll, pitch, yaw, timestamp), saw {v.size}: {v[:8]}")
+    return se3_from_rpy(v[3], v[4], v[5], v[:3]), float(v[6])

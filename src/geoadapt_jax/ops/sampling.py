@@ -1,0 +1,69 @@
+"""Farthest point sampling of one padded cloud, inside jit (keypoints / set-abstraction centres).
+
+Deterministic: it starts from the first valid row and never picks a padded row, so the same
+cloud always gives the same centres and padding cannot leak into the encoder.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["farthest_point_sampling"]
+
+# Sentinels in the running min-distance array; real distances are >= 0.
+_PICKED = -1.0
+_PADDED = -2.0
+
+
+@functools.partial(jax.jit, static_argnames=("num_samples",))
+def _fps(xyz, mask, num_samples):
+    dtype = xyz.dtype
+    first = jnp.argmax(mask).astype(jnp.int32)
+    any_valid = jnp.any(mask)
+    dmin = jnp.where(mask, jnp.finfo(dtype).max, jnp.asarray(_PADDED, dtype))
+    dmin = dmin.at[first].set(jnp.where(any_valid, _PICKED, _PADDED))
+    idx = jnp.zeros((num_samples,), jnp.int32).at[0].set(first)
+    valid = jnp.zeros((num_samples,), bool).at[0].set(any_valid)
+
+    def body(s, carry):
+        idx, valid, dmin, last = carry
+        d = jnp.sum(jnp.square(xyz - xyz[last]), axis=-1)
+        # Sentinels (picked / padded) stay below every real distance, so argmax only returns one
+        # of them once every valid point has been picked; then it repeats a picked (valid) index.
+        dmin = jnp.where(dmin >= 0, jnp.minimum(dmin, d), dmin)
+        nxt = jnp.argmax(dmin).astype(jnp.int32)
+        ok = dmin[nxt] >= 0
+        dmin = dmin.at[nxt].set(jnp.where(ok, jnp.asarray(_PICKED, dtype), dmin[nxt]))
+        return idx.at[s].set(nxt), valid.at[s].set(ok), dmin, nxt
+
+    idx, valid, _, _ = lax.fori_loop(1, num_samples, body, (idx, valid, dmin, first))
+    return idx, valid
+
+
+def farthest_point_sampling(xyz: jax.Array, mask: jax.Array, num_samples: int) -> tuple[jax.Array, jax.Array]:
+    """Greedy farthest point sampling over the valid points.
+
+    Args:
+      xyz: [N, 3] float, metres.
+      mask: [N] bool, True = real point; padded rows are never selected.
+      num_samples: static S >= 1.
+
+    Returns:
+      idx: [S] int32 row indices into ``xyz``; idx[0] is the first valid row, each next one the
+        valid point farthest (squared Euclidean) from those already chosen.
+      valid: [S] bool. If fewer than S points are valid, the extra slots repeat an already chosen
+        valid index with valid False (all False, idx 0, if no point is valid).
+    """
+    xyz = jnp.asarray(xyz)
+    mask = jnp.asarray(mask, bool)
+    if xyz.ndim != 2 or xyz.shape[-1] != 3 or mask.shape != xyz.shape[:1]:
+        raise ValueError(f"farthest_point_sampling: expected xyz [N, 3] and mask [N], got {xyz.shape} and {mask.shape}")
+    if int(num_samples) < 1:
+        raise ValueError(f"farthest_point_sampling: num_samples must be >= 1, got {num_samples}")
+    if not jnp.issubdtype(xyz.dtype, jnp.floating):
+        xyz = xyz.astype(jnp.float32)
+    return _fps(xyz, mask, int(num_samples))
