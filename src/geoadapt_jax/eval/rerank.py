@@ -1,0 +1,121 @@
+"""SGV re-ranking (spectral geometric verification) of retrieval candidates.
+
+Each query's top-k candidates (k = 20) are re-sorted by descending SGV score: correspondences
+from nearest-neighbour matching of local features (every real point of the query takes its
+nearest neighbour in the candidate's feature space, one direction), the consistency matrix M of
+those correspondences, its leading eigenvector v by power iteration, and the score
+``v^T M v / N_valid``. The descriptor distance is *not* fused into the score; candidates below
+rank k keep their places. Used for the ``source_only_sgv`` and ``geoadapt_sgv`` methods.
+
+The numerics are ``gcc.match_features``, ``gcc.select_correspondences`` and ``gcc.sgv_score``;
+this module only gathers pairs on the host, scores them in fixed-size jitted chunks (the last
+padded, so one compilation) and re-sorts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["RerankResult", "pair_sgv_scores", "sgv_rerank"]
+
+
+def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters, num_corr, block_size):
+    from geoadapt_jax import gcc
+
+    matched = gcc.match_features(feat_q, feat_c, mask_q, mask_c)
+    idx, valid = matched[0], matched[1]
+    if num_corr is None:
+        rows_a, rows_b, corr_mask = jnp.arange(idx.shape[0]), idx, valid
+    else:
+        rows_a, rows_b, corr_mask = gcc.select_correspondences(idx, valid, num_corr)
+    return gcc.sgv_score(xyz_q[rows_a], xyz_c[rows_b], corr_mask, d_thr, num_iters, block_size=block_size)
+
+
+@functools.partial(jax.jit, static_argnames=("d_thr", "num_iters", "num_corr", "block_size"))
+def pair_sgv_scores(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr: float = 0.4, num_iters: int = 5,
+                    num_corr: int | None = None, block_size: int | None = None):
+    """SGV scores of P pairs.
+
+    Args:
+      xyz_q, xyz_c: [P, N, 3] float32 clouds (metres) of the queries and the candidates.
+      feat_q, feat_c: [P, N, C] float32 local features.
+      mask_q, mask_c: [P, N] bool, real points.
+      d_thr: metres (SGV 0.4 at 0.1 m voxels; scale with the voxel size).
+      num_iters: power-iteration steps (SGV 5).
+      num_corr: keep at most this many correspondences (None: all N rows of the query).
+      block_size: matrix-free row blocks for large N (see gcc.sgv_score).
+
+    Returns:
+      [P] float32 scores, 0 for a pair without valid correspondences.
+    """
+    fn = functools.partial(_one_pair, d_thr=d_thr, num_iters=num_iters, num_corr=num_corr, block_size=block_size)
+    return jax.vmap(fn)(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c)
+
+
+@dataclasses.dataclass(frozen=True)
+class RerankResult:
+    """Fields: rankings [Q, K] int64 (first k re-sorted); scores [Q, k] float32 SGV score of
+    each re-sorted slot (-inf for empty slots, which sort last)."""
+
+    rankings: np.ndarray
+    scores: np.ndarray
+
+
+def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_mask, *, k: int = 20,
+               d_thr: float = 0.4, num_iters: int = 5, num_corr: int | None = None,
+               block_size: int | None = None, pair_chunk: int = 64, score_fn=None,
+               progress: bool = False) -> RerankResult:
+    """Re-sort each query's top-k candidates by descending SGV score.
+
+    Args:
+      rankings: [Q, K] int, database indices best first (e.g. ``recall.topk_neighbours``);
+        -1 marks an empty slot.
+      query_xyz: [Q, N, 3] float32, query_feat: [Q, N, C] float32, query_mask: [Q, N] bool.
+      db_xyz: [B, N, 3] float32, db_feat: [B, N, C] float32, db_mask: [B, N] bool.
+      k: how many leading candidates are re-sorted (clipped to K).
+      d_thr, num_iters, num_corr, block_size: as in ``pair_sgv_scores``.
+      pair_chunk: pairs per jitted call (memory O(pair_chunk x N^2) on the dense path).
+      score_fn: replaces ``pair_sgv_scores`` (same positional arguments, returns [P]).
+      progress: show a tqdm progress bar.
+
+    Returns:
+      ``RerankResult``; ties in score keep the original (descriptor) order.
+    """
+    from tqdm.auto import tqdm
+
+    rankings = np.asarray(rankings, np.int64)
+    if rankings.ndim != 2 or rankings.shape[0] != np.shape(query_xyz)[0]:
+        raise ValueError(f"sgv_rerank: rankings must be [Q={np.shape(query_xyz)[0]}, K], got {rankings.shape}")
+    k = int(min(k, rankings.shape[1]))
+    top = rankings[:, :k]
+    qi, slot = np.nonzero(top >= 0)
+    ci = top[qi, slot]
+    if score_fn is None:
+        score_fn = functools.partial(pair_sgv_scores, d_thr=float(d_thr), num_iters=int(num_iters),
+                                     num_corr=num_corr, block_size=block_size)
+    qx, qf, qm = np.asarray(query_xyz), np.asarray(query_feat), np.asarray(query_mask, bool)
+    bx, bf, bm = np.asarray(db_xyz), np.asarray(db_feat), np.asarray(db_mask, bool)
+    scores = np.full(top.shape, -np.inf, np.float32)
+    total = qi.size
+    chunk = int(max(1, min(pair_chunk, max(total, 1))))
+    with tqdm(total=total, desc="SGV pairs", unit="pair", disable=not progress) as bar:
+        for start in range(0, total, chunk):
+            stop = min(start + chunk, total)
+            a, b = qi[start:stop], ci[start:stop]
+            pad = chunk - (stop - start)
+            if pad:
+                a = np.concatenate([a, np.full(pad, a[0])])
+                b = np.concatenate([b, np.full(pad, b[0])])
+            out = np.asarray(score_fn(jnp.asarray(qx[a]), jnp.asarray(qf[a]), jnp.asarray(qm[a]),
+                                      jnp.asarray(bx[b]), jnp.asarray(bf[b]), jnp.asarray(bm[b])), np.float32)
+            scores[qi[start:stop], slot[start:stop]] = out[: stop - start]
+            bar.update(stop - start)
+    order = np.argsort(-scores, axis=1, kind="stable")
+    new = rankings.copy()
+    new[:, :k] = np.take_along_axis(top, order, axis=1)
+    return RerankResult(rankings=new, scores=np.take_along_axis(scores, order, axis=1))

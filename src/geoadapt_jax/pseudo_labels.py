@@ -1,0 +1,302 @@
+"""Pseudo-labels on the target domain: retrieval by global descriptor, GCC scoring, thresholds.
+
+For every target cloud a (the *anchor*), its K (50) nearest clouds by L2 distance between
+global descriptors are the candidates; the Geometric Consistency Classifier gives each pair
+(a, b) a likelihood beta; ``beta >= alpha_pos`` (0.95) makes b a positive of a,
+``beta <= alpha_neg`` (0.2) a negative, anything between neither (both bounds inclusive). An
+anchor without at least one positive *and* one negative is excluded from re-training. Labels
+are directional: b being a positive of a says nothing about a's own list.
+
+Ground truth is never used here except by ``statistics``, which measures the labels' precision
+against poses when they are given (a diagnostic that is reported, never trained on).
+
+Retrieval runs jitted on the device in fixed-size chunks of anchors (the last chunk padded), so
+memory is O(chunk x S) and there is one compilation per (chunk, S, D, K).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "PseudoLabels",
+    "generate_pseudo_labels",
+    "label_pairs",
+    "retrieve_topk",
+    "score_candidates",
+    "statistics",
+]
+
+
+@functools.partial(jax.jit, static_argnames=("k", "exclude_self"))
+def _topk_chunk(queries, db, db_sq, offset, *, k: int, exclude_self: bool):
+    """queries [C, D] rows offset..offset+C-1 of db [S, D]; db_sq [S] squared norms."""
+    q = queries.astype(jnp.float32)
+    d2 = jnp.sum(q * q, axis=1)[:, None] + db_sq[None, :] - 2.0 * (q @ db.T)
+    d2 = jnp.maximum(d2, 0.0)
+    if exclude_self:
+        rows = offset + jnp.arange(q.shape[0])
+        cols = jnp.arange(db.shape[0])
+        # finfo.max, not inf, keeps NaN/Inf debugging quiet and sorts self last.
+        d2 = jnp.where(rows[:, None] == cols[None, :], jnp.finfo(d2.dtype).max, d2)
+    # lax.top_k returns the lower index first among equal values: deterministic ties.
+    _, idx = jax.lax.top_k(-d2, k)
+    # The expanded form loses precision for near-identical descriptors (cancellation), so the
+    # K returned distances are recomputed from differences: O(chunk x K x D), cheap.
+    diff = q[:, None, :] - db[idx]
+    return idx.astype(jnp.int32), jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+
+
+def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = True):
+    """The K nearest clouds of every cloud by L2 distance between global descriptors.
+
+    Args:
+      desc: [S, D] float, global descriptors of the S target clouds.
+      k: candidates per cloud (K); needs K <= S - 1 with exclude_self, else K <= S.
+      chunk: anchors per jitted block; memory O(chunk x S). The last block is padded to
+        ``chunk`` rows so every block reuses one compilation.
+      exclude_self: leave each cloud out of its own list.
+
+    Returns:
+      idx: [S, K] int32 candidate indices, nearest first (ties: lower index first).
+      dist: [S, K] float32 L2 distances.
+    """
+    desc = np.asarray(desc, np.float32)
+    if desc.ndim != 2:
+        raise ValueError(f"retrieve_topk: expected desc [S, D], got shape {desc.shape}")
+    s = desc.shape[0]
+    limit = s - 1 if exclude_self else s
+    if not 1 <= k <= limit:
+        raise ValueError(f"retrieve_topk: k={k} must lie in [1, {limit}] for {s} clouds"
+                         f" (exclude_self={exclude_self})")
+    chunk = int(min(chunk, s))
+    db = jnp.asarray(desc)
+    db_sq = jnp.sum(db * db, axis=1)
+    idx_out = np.empty((s, k), np.int32)
+    dist_out = np.empty((s, k), np.float32)
+    for start in range(0, s, chunk):
+        stop = min(start + chunk, s)
+        block = desc[start:stop]
+        if stop - start < chunk:
+            block = np.concatenate([block, np.zeros((chunk - (stop - start), desc.shape[1]), np.float32)])
+        idx, dist = _topk_chunk(jnp.asarray(block), db, db_sq, jnp.int32(start), k=k, exclude_self=exclude_self)
+        idx_out[start:stop] = np.asarray(idx)[: stop - start]
+        dist_out[start:stop] = np.asarray(dist)[: stop - start]
+    return idx_out, dist_out
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_score_pairs():
+    from geoadapt_jax import gcc
+
+    return jax.jit(gcc.score_pairs, static_argnums=(3,))
+
+
+def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 256, *,
+                     progress: bool = True, score_fn=None) -> np.ndarray:
+    """GCC pair likelihood of every (anchor, candidate) pair.
+
+    Args:
+      gcc_params: GCC parameters (pytree from ``gcc.init_gcc`` / training).
+      gcc_cfg: ``gcc.GCCConfig`` (hashable; static under jit).
+      xyz: [S, N, 3] float32, padded clouds (metres, sensor frame).
+      local: [S, N, C] float32, per-point local features of the frozen encoder.
+      mask: [S, N] bool, True for real points.
+      idx: [S, K] int, candidates of each anchor (from ``retrieve_topk``).
+      chunk: pairs per call of ``gcc.score_pairs`` (fixed; the last call is padded with copies
+        of the first pair so it compiles once).
+      progress: show a tqdm progress bar.
+      score_fn: replaces ``gcc.score_pairs`` (same signature), e.g. in tests.
+
+    Returns:
+      beta: [S, K] float32 in (0, 1).
+    """
+    from tqdm.auto import tqdm
+
+    xyz, local, mask = np.asarray(xyz), np.asarray(local), np.asarray(mask, bool)
+    idx = np.asarray(idx, np.int64)
+    s, k = idx.shape
+    if xyz.shape[0] != s or local.shape[:2] != xyz.shape[:2] or mask.shape != xyz.shape[:2]:
+        raise ValueError(f"score_candidates: expected xyz [S={s}, N, 3], local [S, N, C], mask [S, N];"
+                         f" got {xyz.shape}, {local.shape}, {mask.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= s):
+        raise ValueError(f"score_candidates: candidate index out of range [0, {s}): {idx.min()}..{idx.max()}")
+    fn = _jitted_score_pairs() if score_fn is None else score_fn
+    anchors = np.repeat(np.arange(s), k)
+    cands = idx.reshape(-1)
+    total = anchors.size
+    chunk = int(max(1, min(chunk, total)))
+    beta = np.empty(total, np.float32)
+    with tqdm(total=total, desc="GCC pairs", unit="pair", disable=not progress) as bar:
+        for start in range(0, total, chunk):
+            stop = min(start + chunk, total)
+            a, b = anchors[start:stop], cands[start:stop]
+            pad = chunk - (stop - start)
+            if pad:
+                a = np.concatenate([a, np.full(pad, a[0])])
+                b = np.concatenate([b, np.full(pad, b[0])])
+            batch_a = {"xyz": jnp.asarray(xyz[a]), "feat": jnp.asarray(local[a]), "mask": jnp.asarray(mask[a])}
+            batch_b = {"xyz": jnp.asarray(xyz[b]), "feat": jnp.asarray(local[b]), "mask": jnp.asarray(mask[b])}
+            out = np.asarray(fn(gcc_params, batch_a, batch_b, gcc_cfg), np.float32)
+            beta[start:stop] = out[: stop - start]
+            bar.update(stop - start)
+    return beta.reshape(s, k)
+
+
+@dataclasses.dataclass(frozen=True)
+class PseudoLabels:
+    """Pseudo-labels of S target clouds with K candidates each.
+
+    Fields:
+      anchors: [S] int64, the cloud id of each row (row i labels cloud ``anchors[i]``).
+      candidates: [S, K] int64, candidate cloud ids (same id space as ``anchors``).
+      betas: [S, K] float32, GCC pair likelihoods.
+      positive: [S, K] bool, beta >= alpha_pos.
+      negative: [S, K] bool, beta <= alpha_neg.
+      excluded: [S] bool, row has no positive or no negative; not used as an anchor.
+      alpha_pos, alpha_neg: the thresholds used.
+    """
+
+    anchors: np.ndarray
+    candidates: np.ndarray
+    betas: np.ndarray
+    positive: np.ndarray
+    negative: np.ndarray
+    excluded: np.ndarray
+    alpha_pos: float = 0.95
+    alpha_neg: float = 0.2
+
+    @property
+    def num_clouds(self) -> int:
+        return int(self.anchors.shape[0])
+
+    def save(self, path) -> None:
+        """Write an .npz atomically (temporary file in the same folder, then os.replace)."""
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".pseudo_labels.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, anchors=self.anchors, candidates=self.candidates, betas=self.betas,
+                         positive=self.positive, negative=self.negative, excluded=self.excluded,
+                         alpha_pos=np.float64(self.alpha_pos), alpha_neg=np.float64(self.alpha_neg))
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path) -> "PseudoLabels":
+        """Read labels written by ``save``; names the file and the missing field on failure."""
+        with np.load(os.fspath(path)) as z:
+            need = ("anchors", "candidates", "betas", "positive", "negative", "excluded", "alpha_pos", "alpha_neg")
+            missing = [n for n in need if n not in z.files]
+            if missing:
+                raise ValueError(f"{path}: not a pseudo-label file, missing {missing} (has {z.files})")
+            return cls(anchors=z["anchors"], candidates=z["candidates"], betas=z["betas"], positive=z["positive"],
+                       negative=z["negative"], excluded=z["excluded"], alpha_pos=float(z["alpha_pos"]),
+                       alpha_neg=float(z["alpha_neg"]))
+
+    def to_lists(self, num: int | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Positives and negatives of every anchor for training.
+
+        Args:
+          num: number of clouds in the id space (default: largest id + 1).
+
+        Returns ``(positives, negatives)``: two lists of length ``num`` indexed by cloud id, each
+        an int64 array of candidate ids; excluded anchors (and ids without a row) get empty arrays.
+        """
+        top = int(max(self.anchors.max(initial=-1), self.candidates.max(initial=-1))) + 1
+        num = top if num is None else int(num)
+        if num < top:
+            raise ValueError(f"to_lists: num={num} is smaller than the largest cloud id + 1 ({top})")
+        empty = np.zeros(0, np.int64)
+        positives, negatives = [empty] * num, [empty] * num
+        for row in np.flatnonzero(~self.excluded):
+            a = int(self.anchors[row])
+            positives[a] = self.candidates[row][self.positive[row]].astype(np.int64)
+            negatives[a] = self.candidates[row][self.negative[row]].astype(np.int64)
+        return positives, negatives
+
+    def to_pair_labels(self, num: int | None = None):
+        """The labels as ``data.PairLabels`` (``from_explicit``) for the tuple batcher."""
+        try:
+            from geoadapt_jax.data import PairLabels
+        except ImportError:
+            from geoadapt_jax.data.mining import PairLabels
+        positives, negatives = self.to_lists(num)
+        return PairLabels.from_explicit(len(positives), positives, negatives)
+
+
+def label_pairs(idx, beta, alpha_pos: float = 0.95, alpha_neg: float = 0.2, *, ids=None) -> PseudoLabels:
+    """Threshold GCC likelihoods into pseudo-labels.
+
+    Args:
+      idx: [S, K] int, candidate rows of each anchor row.
+      beta: [S, K] float, GCC likelihood of each (anchor, candidate) pair.
+      alpha_pos: positive when beta >= alpha_pos. alpha_neg: negative when beta <= alpha_neg.
+      ids: optional [S] int, cloud id of each row (default 0..S-1); rows and candidates are
+        mapped through it.
+    """
+    idx = np.asarray(idx, np.int64)
+    beta = np.asarray(beta, np.float32)
+    if idx.ndim != 2 or beta.shape != idx.shape:
+        raise ValueError(f"label_pairs: expected idx and beta of one shape [S, K], got {idx.shape} and {beta.shape}")
+    if not alpha_neg < alpha_pos:
+        raise ValueError(f"label_pairs: need alpha_neg < alpha_pos, got {alpha_neg} and {alpha_pos}")
+    ids = np.arange(idx.shape[0], dtype=np.int64) if ids is None else np.asarray(ids, np.int64)
+    positive = beta >= np.float32(alpha_pos)
+    negative = beta <= np.float32(alpha_neg)
+    excluded = ~(positive.any(axis=1) & negative.any(axis=1))
+    return PseudoLabels(anchors=ids, candidates=ids[idx], betas=beta, positive=positive, negative=negative,
+                        excluded=excluded, alpha_pos=float(alpha_pos), alpha_neg=float(alpha_neg))
+
+
+def generate_pseudo_labels(global_desc, xyz, local, mask, gcc_params, gcc_cfg, *, k: int = 50,
+                           alpha_pos: float = 0.95, alpha_neg: float = 0.2, retrieval_chunk: int = 1024,
+                           pair_chunk: int = 256, progress: bool = True, score_fn=None) -> PseudoLabels:
+    """Retrieval + GCC scoring + thresholds in one call (arrays as in the functions above)."""
+    idx, _ = retrieve_topk(global_desc, k=k, chunk=retrieval_chunk, exclude_self=True)
+    beta = score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk=pair_chunk, progress=progress,
+                            score_fn=score_fn)
+    return label_pairs(idx, beta, alpha_pos, alpha_neg)
+
+
+def statistics(labels: PseudoLabels, positions=None, t_pos: float = 3.0, t_neg: float = 20.0) -> dict:
+    """Counts and (with ground truth) precisions of pseudo-labels.
+
+    Counts are over the anchors kept for training (excluded rows contribute nothing).
+
+    Args:
+      labels: the pseudo-labels.
+      positions: optional [num_clouds, 2|3] float, ground-truth positions indexed by cloud id.
+      t_pos: a positive is correct if the two clouds are within t_pos metres (inclusive).
+      t_neg: a negative is correct if they are at least t_neg metres apart.
+
+    Returns:
+      {"anchors", "positives", "negatives", "excluded_anchors", "positive_precision",
+      "negative_precision"}; precisions in [0, 1], None without positions or without pairs.
+    """
+    keep = ~labels.excluded
+    pos = labels.positive & keep[:, None]
+    neg = labels.negative & keep[:, None]
+    out = {"anchors": int(keep.sum()), "positives": int(pos.sum()), "negatives": int(neg.sum()),
+           "excluded_anchors": int(labels.excluded.sum()), "positive_precision": None, "negative_precision": None}
+    if positions is None:
+        return out
+    p = np.asarray(positions, np.float64)
+    d = np.linalg.norm(p[labels.anchors][:, None, :] - p[labels.candidates], axis=-1)
+    if pos.any():
+        out["positive_precision"] = float((d[pos] <= t_pos).mean())
+    if neg.any():
+        out["negative_precision"] = float((d[neg] >= t_neg).mean())
+    return out
