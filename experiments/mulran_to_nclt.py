@@ -1,0 +1,11 @@
+"""mulran -> nclt: a GeoAdapt experiment of the paper on the real datasets.
+
+  python -m experiments.run --config=experiments/mulran_to_nclt.py \
+      --config.source.root=/path/to/mulran --config.target.root=/path/to/nclt --workdir=runs/mulran_to_nclt
+"""
+
+from experiments._real import make
+
+
+def get_config(arg=None):
+    return make("mulran", "nclt", arg)

@@ -1,0 +1,60 @@
+"""The embedded default: simulated urban HDL-64E source -> simulated forest VLP-16 target.
+
+A "severe" shift in the paper's sense (urban 64-beam to forest 16-beam), generated on this
+machine by geoadapt_jax.data.synthetic (deterministic for the seed) the first time it runs.
+
+  python -m experiments.run --config=experiments/synthetic_urban_to_forest.py --workdir=workdir/demo
+  python -m experiments.run --config=experiments/synthetic_urban_to_forest.py:smoke --workdir=/tmp/smoke
+
+Expected on a 2-core CPU: see README.md ("Results on the simulated default").
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from experiments.common import base_config, dataset
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = base_config()
+    c.experiment = "synthetic_urban_to_forest"
+    c.source = dataset("synthetic", "data/synthetic", "sim-urban (HDL-64E)")
+    c.source.generate = ml_collections.ConfigDict(dict(world="urban", sensor="hdl64", runs=4, scans_per_run=500, seed=0))
+    c.source.holdout_runs = [3]
+    c.target = dataset("synthetic", "data/synthetic", "sim-forest (VLP-16)")
+    c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=1))
+
+    c.model.update(dict(
+        num_points=1024, sa_centres=(256, 64), sa_k=(16, 16), sa_radius=(None, None),
+        sa_mlps=((32, 64), (64, 128)), fp_mlps=((64,), (32,)), global_mlp=(256,),
+    ))
+    c.preprocess.source = dict(preset="synthetic", num_points=1024)
+    c.preprocess.target = dict(preset="synthetic", num_points=1024)
+    c.pretrain.update(dict(epochs=6, decay_epochs=(4,), tuples_per_batch=8, steps_per_epoch=120,
+                           num_corr=256, num_neg=256, corr_max_dist=0.3, corr_icp_dist=0.6, corr_icp_iters=30,
+                           val_max_queries=200))
+    c.gcc.update(dict(d_thr=1.2, epochs=5, max_anchors=600))
+    c.adapt.update(dict(epochs=4, decay_epochs=(3,), lr=1e-4, steps_per_epoch=80))
+    c.pseudo.update(dict(k=50))
+
+    if arg == "smoke":
+        # Minutes-long end-to-end run of every stage on tiny worlds (used by the test suite).
+        c.source.root = c.target.root = "data/synthetic_smoke"
+        c.source.generate.update(dict(runs=2, scans_per_run=40))
+        c.source.holdout_runs = [1]
+        c.target.generate.update(dict(runs=2, scans_per_run=40))
+        c.model.update(dict(num_points=256, sa_centres=(64, 16), sa_k=(8, 8), sa_mlps=((16,), (32,)),
+                            fp_mlps=((16,), (16,)), global_mlp=(64,), global_dim=64))
+        c.preprocess.source = dict(preset="synthetic", num_points=256, capacity=32768)
+        c.preprocess.target = dict(preset="synthetic", num_points=256, capacity=32768)
+        c.pretrain.update(dict(epochs=1, decay_epochs=(), steps_per_epoch=3, tuples_per_batch=2, num_corr=64,
+                               num_neg=64, corr_icp=False, val_max_queries=10))
+        c.gcc.update(dict(num_corr=64, epochs=1, max_anchors=20))
+        c.pseudo.update(dict(k=5, pair_chunk=16))
+        c.adapt.update(dict(epochs=1, decay_epochs=(), steps_per_epoch=2, tuples_per_batch=2))
+        c.eval.update(dict(sgv_top_k=5))
+        c.embed_batch = 8
+    elif arg:
+        raise ValueError(f"unknown config argument {arg!r}; expected nothing or 'smoke'")
+    return c

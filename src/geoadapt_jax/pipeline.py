@@ -1,0 +1,542 @@
+"""The GeoAdapt main job: pre-train -> GCC -> pseudo-label -> adapt (+ supervised) -> evaluate -> report.
+
+``run_experiment(config, workdir)`` is what ``python -m experiments.run`` calls. Each stage
+writes its output into the workdir and a ``stages/<stage>.json`` marker when it completes; a
+stage whose marker exists is skipped, and an interrupted stage resumes from its orbax
+checkpoints (the training loops own that). Datasets are opened, and checked, before any work.
+
+Ground truth of the target is kept out of adaptation structurally: the pseudo-label and adapt
+stages only ever see ``target.subset("train").without_poses()`` (a ``data.UnlabeledView``,
+which holds no poses). Target poses are used by ``evaluate``, by the supervised upper bound
+(``supervised``, a separate stage that exists to be compared against) and by the reported
+pseudo-label precisions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import pathlib
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger("geoadapt_jax.pipeline")
+
+ALL_STAGES = ("pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate")
+
+
+# ------------------------------------------------------------------------------------ helpers
+def _atomic_bytes(path: pathlib.Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_json(path: pathlib.Path, obj: Any) -> None:
+    _atomic_bytes(path, (json.dumps(obj, indent=2, default=_jsonable) + "\n").encode())
+
+
+def _jsonable(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def _say(msg: str) -> None:
+    print(f"[geoadapt] {msg}", flush=True)
+
+
+def save_params(path: pathlib.Path, params) -> None:
+    """Writes a parameter pytree as flax msgpack, atomically."""
+    from flax import serialization
+
+    _atomic_bytes(path, serialization.msgpack_serialize(jax_to_numpy(params)))
+
+
+def load_params(path: pathlib.Path):
+    """Reads a parameter pytree written by :func:`save_params` (nested dicts of numpy arrays)."""
+    from flax import serialization
+
+    with open(path, "rb") as f:
+        return serialization.msgpack_restore(f.read())
+
+
+def jax_to_numpy(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, tree)
+
+
+# ---------------------------------------------------------------------------------- datasets
+def _loader(kind: str):
+    from geoadapt_jax import data
+
+    loaders = {
+        "synthetic": data.load_synthetic,
+        "kitti": data.load_kitti,
+        "mulran": data.load_mulran,
+        "nclt": data.load_nclt,
+        "alita": data.load_alita,
+        "wild_places": data.load_wild_places,
+        "folder": data.load_folder,
+    }
+    if kind not in loaders:
+        raise ValueError(f"unknown dataset kind {kind!r}; known: {sorted(loaders)}")
+    return loaders[kind]
+
+
+def open_dataset(section) -> Any:
+    """Opens the dataset a config section describes (``kind``, ``root``, ``args``).
+
+    A simulated dataset (``kind="synthetic"``) with a ``generate`` block is generated first
+    when its root does not hold it yet (skipped when it does, resumed when partial).
+    """
+    kind, root = section.kind, section.root
+    if kind == "synthetic" and section.get("generate") is not None:
+        # root is the parent folder; the dataset lands in root/<world>_<sensor>/.
+        from geoadapt_jax.data import synthetic
+
+        g = section.generate
+        t0 = time.perf_counter()
+        root = synthetic.generate_dataset(world=g.world, sensor=g.sensor, runs=int(g.runs),
+                                          scans_per_run=int(g.scans_per_run), seed=int(g.seed), out=root)
+        dt = time.perf_counter() - t0
+        if dt > 2.0:
+            _say(f"  simulated {g.world} world ({g.sensor}, {g.runs} runs x {g.scans_per_run} scans) ready in {dt:.0f} s")
+    args = dict(section.get("args") or {})
+    return _loader(kind)(root, **args)
+
+
+def _holdout_split(ds, holdout_runs: Sequence[int]):
+    """(train dataset, validation dataset) of a labelled source: validation queries come from
+    the held-out runs, against the first run as database."""
+    runs = np.unique(ds.sequence)
+    hold = [r for r in runs if int(r) in {int(h) % len(runs) for h in holdout_runs}]
+    if not hold or len(runs) < 2:
+        return ds, None
+    train_idx = np.flatnonzero(~np.isin(ds.sequence, hold))
+    val_idx = np.flatnonzero(np.isin(ds.sequence, hold) | (ds.sequence == runs[0]))
+    return ds.subset(train_idx), ds.subset(val_idx)
+
+
+# ----------------------------------------------------------------------------- stage configs
+def stage_config(config, domain: str):
+    """The view of the experiment config the training stages read: model, preprocess (of the
+    domain: "source" or "target"), augment, pretrain, gcc, adapt."""
+    import ml_collections
+
+    cd = ml_collections.ConfigDict()
+    cd.model = config.model
+    cd.preprocess = config.preprocess[domain]
+    cd.augment = config.augment
+    cd.pretrain = config.pretrain
+    cd.gcc = config.gcc
+    cd.adapt = config.adapt
+    return cd
+
+
+def _configs(config):
+    from geoadapt_jax import gcc
+    from geoadapt_jax.data import PreprocessConfig
+    from geoadapt_jax.models import ModelConfig
+    from geoadapt_jax.train.gcc_stage import gcc_config_of
+
+    model_cfg = ModelConfig.from_config(config.model)
+    pre = {d: PreprocessConfig.from_config(config.preprocess[d]) for d in ("source", "target")}
+    gcc_cfg, _ = gcc_config_of(stage_config(config, "source"))
+    assert isinstance(gcc_cfg, gcc.GCCConfig)
+    return model_cfg, pre, gcc_cfg
+
+
+class Run:
+    """Book-keeping of one experiment run in a workdir: markers, timings, params files."""
+
+    def __init__(self, workdir):
+        self.workdir = pathlib.Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        (self.workdir / "stages").mkdir(exist_ok=True)
+        (self.workdir / "params").mkdir(exist_ok=True)
+
+    def done(self, stage: str) -> dict | None:
+        p = self.workdir / "stages" / f"{stage}.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+    def mark(self, stage: str, seconds: float, **info) -> None:
+        _write_json(self.workdir / "stages" / f"{stage}.json", {"stage": stage, "seconds": seconds, **info})
+
+    def params_path(self, name: str) -> pathlib.Path:
+        return self.workdir / "params" / f"{name}.msgpack"
+
+    def timings(self) -> dict:
+        out = {}
+        for p in sorted((self.workdir / "stages").glob("*.json")):
+            d = json.loads(p.read_text())
+            out[d["stage"]] = round(float(d["seconds"]), 1)
+        return out
+
+
+# ----------------------------------------------------------------------------------- stages
+def pretrain_stage(config, run: Run, source_train, source_val):
+    from geoadapt_jax.train import run_pretrain
+
+    if run.done("pretrain"):
+        return load_params(run.params_path("pretrain"))
+    _say(f"stage pretrain: {len(source_train)} source scans, {config.pretrain.epochs} epochs")
+    t0 = time.perf_counter()
+    params = run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir))
+    save_params(run.params_path("pretrain"), params)
+    val = {}
+    vp = run.workdir / "pretrain_val.json"
+    if vp.is_file():
+        val = json.loads(vp.read_text())
+    run.mark("pretrain", time.perf_counter() - t0, validation=val)
+    if val:
+        _say("  source validation (held-out run, 3 m): untrained R@1 {:.1f}  ->  trained R@1 {:.1f}".format(
+            val.get("untrained", {}).get("R@1", float("nan")), val.get("trained", {}).get("R@1", float("nan"))))
+    return params
+
+
+def gcc_stage(config, run: Run, model_params, model_cfg, source_train):
+    from geoadapt_jax.train.gcc_stage import run_gcc_training
+
+    if run.done("gcc"):
+        return load_params(run.params_path("gcc"))
+    _say("stage gcc: training the Geometric Consistency Classifier on source pairs (encoder frozen)")
+    t0 = time.perf_counter()
+    gcc_params = run_gcc_training(stage_config(config, "source"), model_params, model_cfg, source_train,
+                                  str(run.workdir))
+    save_params(run.params_path("gcc"), gcc_params)
+    val = {}
+    vp = run.workdir / "gcc_val.json"
+    if vp.is_file():
+        val = json.loads(vp.read_text())
+    run.mark("gcc", time.perf_counter() - t0, validation=val)
+    return gcc_params
+
+
+def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gcc_cfg, target_view, pre_cfg):
+    """Pseudo-labels of an unlabelled target view; returns ``pseudo_labels.PseudoLabels``.
+
+    ``target_view`` is a ``data.UnlabeledView``: nothing here can read target poses.
+    """
+    from geoadapt_jax import pseudo_labels as pl
+    from geoadapt_jax.embedding import embed_clouds
+
+    out = run.workdir / "pseudo_labels.npz"
+    if run.done("pseudo_label") and out.is_file():
+        return pl.PseudoLabels.load(out)
+    p = config.pseudo
+    _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p.k} candidates each")
+    t0 = time.perf_counter()
+    emb = embed_clouds(model_params, model_cfg, target_view, np.arange(len(target_view)), pre_cfg,
+                       batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
+    labels = pl.generate_pseudo_labels(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
+                                       k=int(p.k), alpha_pos=float(p.alpha_pos), alpha_neg=float(p.alpha_neg),
+                                       pair_chunk=int(p.pair_chunk), progress=True)
+    labels.save(out)
+    run.mark("pseudo_label", time.perf_counter() - t0)
+    return labels
+
+
+def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt"):
+    """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view)."""
+    from geoadapt_jax.train import run_adapt
+
+    if run.done(name):
+        return load_params(run.params_path(name))
+    _say(f"stage {name}: re-training on {len(target_view)} target clouds, {config.adapt.epochs} epochs")
+    t0 = time.perf_counter()
+    params = run_adapt(stage_config(config, "target"), target_view, labels, init_params, str(run.workdir), name=name)
+    save_params(run.params_path(name), params)
+    run.mark(name, time.perf_counter() - t0)
+    return params
+
+
+# ------------------------------------------------------------------------------- evaluation
+def _eval_rows(target):
+    """(rows to embed, query mask over them, run ids, positions) of the target's evaluation."""
+    q = np.zeros(len(target), bool)
+    q[target.split("query")] = True
+    rows = np.arange(len(target))
+    return rows, q, np.asarray(target.sequence), target.positions()
+
+
+def _pair_distances(desc, pos, run_ids, query_mask, t_pos, t_neg, rng, max_pairs=20000):
+    """L2 descriptor distances of ground-truth positive and negative pairs across runs (Fig. 2)."""
+    from scipy.spatial import cKDTree
+
+    qi = np.flatnonzero(query_mask)
+    tree = cKDTree(pos[:, :2])
+    pos_pairs = []
+    for i in qi:
+        for j in tree.query_ball_point(pos[i, :2], t_pos):
+            if run_ids[j] != run_ids[i]:
+                pos_pairs.append((i, j))
+    pos_pairs = np.asarray(pos_pairs, np.int64).reshape(-1, 2)
+    if len(pos_pairs) > max_pairs:
+        pos_pairs = pos_pairs[rng.choice(len(pos_pairs), max_pairs, replace=False)]
+    a = rng.choice(qi, size=max(len(pos_pairs), 1) * 2)
+    b = rng.integers(0, len(pos), size=a.size)
+    far = np.linalg.norm(pos[a, :2] - pos[b, :2], axis=1) >= t_neg
+    neg_pairs = np.stack([a[far], b[far]], 1)[: max(len(pos_pairs), 1)]
+    d = lambda pp: np.linalg.norm(desc[pp[:, 0]] - desc[pp[:, 1]], axis=1) if len(pp) else np.zeros(0)  # noqa: E731
+    return d(pos_pairs), d(neg_pairs)
+
+
+def _top1_pr(desc, pos, run_ids, query_mask, t_pos, t_neg):
+    """Precision-recall of top-1 retrieval over every ordered run pair (queries pooled)."""
+    from geoadapt_jax.eval import retrieval_precision_recall, topk_neighbours
+
+    d1, g1, rev = [], [], []
+    runs = np.unique(run_ids)
+    for i in runs:
+        db = np.flatnonzero(run_ids == i)
+        for j in runs:
+            if i == j:
+                continue
+            q = np.flatnonzero((run_ids == j) & query_mask)
+            if not q.size:
+                continue
+            idx, dist = topk_neighbours(desc[q], desc[db], 1)
+            geo = np.linalg.norm(pos[q, None, :2] - pos[None, db, :2], axis=-1)
+            d1.append(dist[:, 0])
+            g1.append(geo[np.arange(q.size), idx[:, 0]])
+            rev.append(geo.min(axis=1) <= t_pos)
+    curve = retrieval_precision_recall(np.concatenate(d1), np.concatenate(g1), np.concatenate(rev), t_pos=t_pos,
+                                       t_neg=t_neg)
+    return curve
+
+
+def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pre_cfg, gcc_params, gcc_cfg,
+                   labels=None, notes=()):
+    """Evaluates every method on the target's evaluation protocol and writes the report."""
+    from geoadapt_jax import eval as ev
+    from geoadapt_jax import pseudo_labels as pl
+    from geoadapt_jax import report
+    from geoadapt_jax.embedding import embed_clouds
+
+    t0 = time.perf_counter()
+    e = config.eval
+    radius = float(e.radius)
+    rows, qmask, run_ids, pos = _eval_rows(target)
+    _say(f"stage evaluate: {len(rows)} target clouds, {int(qmask.sum())} in test regions, "
+         f"{len(np.unique(run_ids))} runs, inter-sequence protocol at {radius:g} m")
+    methods, details = {}, {}
+    emb = {}
+    for name, params in methods_params.items():
+        emb[name] = embed_clouds(params, model_cfg, target, rows, pre_cfg, batch_size=int(config.embed_batch),
+                                 seed=int(config.seed), with_local=name == "source_only", keep_clouds=name == "source_only",
+                                 desc=f"embed {name}")
+        r = ev.evaluate_inter_sequence(emb[name]["global"], pos, run_ids, qmask, radius=radius)
+        methods[name] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
+        details[name] = r
+        _say(f"  {name:16s} R@1 {methods[name]['R@1']:6.2f}  R@5 {methods[name]['R@5']:6.2f}  R@1% {methods[name]['R@1%']:6.2f}")
+
+    # SGV re-ranking of the top-k by the SGV score; local features come from the source local
+    # decoder, which adaptation leaves untouched, so both re-rankings use the same features.
+    if e.sgv and "source_only" in emb:
+        src = emb["source_only"]
+        for name in [m for m in ("source_only", "geoadapt") if m in emb]:
+            desc = emb[name]["global"]
+
+            def rank_fn(q_rows, db_rows, depth, desc=desc):
+                idx, _ = ev.topk_neighbours(desc[q_rows], desc[db_rows], max(depth, int(e.sgv_top_k)))
+                rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+                                   src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows],
+                                   k=int(e.sgv_top_k), d_thr=float(gcc_cfg.d_thr), num_iters=int(gcc_cfg.num_iters),
+                                   num_corr=int(gcc_cfg.num_corr))
+                return rr.rankings[:, :depth]
+
+            r = ev.evaluate_inter_sequence(desc, pos, run_ids, qmask, radius=radius, rank_fn=rank_fn)
+            methods[f"{name}_sgv"] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
+            _say(f"  {name + '_sgv':16s} R@1 {methods[name + '_sgv']['R@1']:6.2f}  R@5 {methods[name + '_sgv']['R@5']:6.2f}"
+                 f"  R@1% {methods[name + '_sgv']['R@1%']:6.2f}")
+
+    if e.scancontext:
+        sc = ev.scancontext
+        sc_cfg = sc.ScanContextConfig(max_range=float(e.scancontext_max_range))
+        scs = sc.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
+
+        def sc_rank(q_rows, db_rows, depth):
+            m = sc.retrieve(scs[q_rows], scs[db_rows], sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates))
+            return np.asarray(m.idx)[:, :depth]
+
+        r = ev.evaluate_inter_sequence(scs.reshape(len(scs), -1), pos, run_ids, qmask, radius=radius, rank_fn=sc_rank)
+        methods["scancontext"] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
+        _say(f"  {'scancontext':16s} R@1 {methods['scancontext']['R@1']:6.2f}  R@5 {methods['scancontext']['R@5']:6.2f}"
+             f"  R@1% {methods['scancontext']['R@1%']:6.2f}")
+
+    # Pseudo-label quality against ground truth: a diagnostic, reported only.
+    stats = None
+    extras: dict = {"protocol": (
+        f"Inter-sequence (Wild-Places protocol): every ordered pair of runs (i, j), i != j; queries are run j's "
+        f"clouds inside the test regions, the database is all of run i; a query is correct if a retrieved "
+        f"database cloud lies within {radius:g} m; R@1% uses the top max(round(N_db/100), 1). Recalls are "
+        f"averaged over run pairs. SGV re-ranks the top {int(e.sgv_top_k)} by v^T M v / N.")}
+    if labels is not None:
+        train = target.subset("train")
+        stats = pl.statistics(labels, train.positions(), t_pos=3.0, t_neg=20.0)
+        tpos = train.positions()
+        anc, slot = np.nonzero(np.asarray(labels.positive))
+        cand = np.asarray(labels.candidates)[anc, slot]
+        extras["pseudo_label_distances"] = np.linalg.norm(tpos[anc, :2] - tpos[cand, :2], axis=1)
+        extras["t_pos"] = 3.0
+    if notes:
+        extras["notes"] = "\n".join(notes)
+    rng = np.random.default_rng(0)
+    if "source_only" in emb and "geoadapt" in emb:
+        extras["histograms"] = {
+            "before": _pair_distances(emb["source_only"]["global"], pos, run_ids, qmask, 3.0, 20.0, rng),
+            "after": _pair_distances(emb["geoadapt"]["global"], pos, run_ids, qmask, 3.0, 20.0, np.random.default_rng(0)),
+        }
+    curves = {}
+    for name in emb:
+        c = _top1_pr(emb[name]["global"], pos, run_ids, qmask, 3.0, 20.0)
+        curves[name] = (c.precision, c.recall)
+        methods[name]["F1max"] = float(ev.f1_max(c)[0])
+    extras["pr_curves"] = curves
+    if "source_only" in emb:
+        extras["pairs"] = _example_pairs(emb["source_only"], pos, run_ids, gcc_params, gcc_cfg)
+    ablation_path = run.workdir / "ablation.json"
+    if ablation_path.is_file():
+        extras["ablation"] = json.loads(ablation_path.read_text())
+
+    run.mark("evaluate", time.perf_counter() - t0)
+    results = {
+        "experiment": config.experiment,
+        "source": config.source.name,
+        "target": config.target.name,
+        "methods": methods,
+        "pseudo_labels": stats,
+        "timings_s": run.timings(),
+    }
+    paths = report.write_report(run.workdir, results, extras)
+    return results, paths
+
+
+def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg) -> dict:
+    """The GCC's intermediate results for one pair: matched points, inlier probabilities, beta.
+
+    Returns numpy {"corr_a": [K, 3], "corr_b": [K, 3], "eigenvector": [K], "valid": [K], "beta": ()}.
+    """
+    import jax.numpy as jnp
+
+    from geoadapt_jax import gcc
+
+    xyz_a, feat_a, mask_a = jnp.asarray(xyz_a), jnp.asarray(feat_a), jnp.asarray(mask_a)
+    xyz_b, feat_b, mask_b = jnp.asarray(xyz_b), jnp.asarray(feat_b), jnp.asarray(mask_b)
+    idx, valid, d2 = gcc.match_features(feat_a, feat_b, mask_a, mask_b, mutual=gcc_cfg.mutual)
+    ra, rb, cm = gcc.select_correspondences(idx, valid, gcc_cfg.num_corr, dist2=d2, method=gcc_cfg.selection)
+    ca, cb = xyz_a[ra], xyz_b[rb]
+    e = gcc.leading_eigenvector(gcc.consistency_matrix(ca, cb, gcc_cfg.d_thr, cm), gcc_cfg.num_iters, cm)
+    beta = gcc.pair_likelihood(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
+    e = e / jnp.maximum(jnp.max(e), 1e-12)
+    return {"corr_a": np.asarray(ca), "corr_b": np.asarray(cb), "eigenvector": np.asarray(e),
+            "valid": np.asarray(cm), "beta": float(beta)}
+
+
+def _example_pairs(emb, pos, run_ids, gcc_params, gcc_cfg) -> dict:
+    """One positive and one negative target pair (across runs) with their correspondences and
+    inlier probabilities, for the report's GCC figure."""
+    rng = np.random.default_rng(0)
+    probe = rng.choice(len(pos), size=min(len(pos), 400), replace=False)
+    d = np.linalg.norm(pos[probe, None, :2] - pos[None, :, :2], axis=-1)
+    diff_run = run_ids[probe, None] != run_ids[None, :]
+    out = {}
+    for title, ok in (("positive pair", (d <= 1.5) & diff_run), ("negative pair", (d >= 50.0) & diff_run)):
+        cand = np.argwhere(ok)
+        if not len(cand):
+            continue
+        i, b = cand[len(cand) // 2]
+        a = probe[i]
+        info = correspondence_details(gcc_params, emb["xyz"][a], emb["local"][a], emb["mask"][a],
+                                      emb["xyz"][b], emb["local"][b], emb["mask"][b], gcc_cfg)
+        dist = float(np.linalg.norm(pos[a, :2] - pos[b, :2]))
+        out[f"{title} ({dist:.1f} m apart, beta {info['beta']:.2f})"] = {
+            "xyz_a": emb["xyz"][a][emb["mask"][a]], "xyz_b": emb["xyz"][b][emb["mask"][b]],
+            "corr_a": info["corr_a"][info["valid"]], "corr_b": info["corr_b"][info["valid"]],
+            "inlier": info["eigenvector"][info["valid"]],
+        }
+    return out
+
+
+# ------------------------------------------------------------------------------------ driver
+def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict | None:
+    """Runs the configured stages of one experiment in ``workdir``; returns results (or None
+    when ``evaluate`` is not among the stages)."""
+    from geoadapt_jax import distributed
+    from geoadapt_jax.data.mining import mine_pairs
+
+    stages = list(stages or [s.strip() for s in str(config.stages).split(",") if s.strip()])
+    unknown = sorted(set(stages) - set(ALL_STAGES))
+    if unknown:
+        raise ValueError(f"unknown stages {unknown}; known: {list(ALL_STAGES)}")
+    distributed.initialize(config)
+    run = Run(workdir)
+    t_start = time.perf_counter()
+    model_cfg, pre, gcc_cfg = _configs(config)
+    _write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
+
+    # Open (and for the simulated default, generate) both datasets before any training.
+    source = open_dataset(config.source)
+    target = open_dataset(config.target)
+    source_train, source_val = _holdout_split(source, list(config.source.get("holdout_runs") or []))
+    target_train = target.subset("train")
+    target_view = target_train.without_poses()
+    _say(f"source {config.source.name}: {len(source_train)} training scans"
+         f"{'' if source_val is None else f', {len(source_val)} validation scans'}; "
+         f"target {config.target.name}: {len(target_view)} unlabelled training clouds, {len(target)} in all")
+
+    want = set(stages)
+    need_pre = want & {"pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate"}
+    params = pretrain_stage(config, run, source_train, source_val) if need_pre else None
+    gcc_params = None
+    if want & {"gcc", "pseudo_label", "adapt", "evaluate"}:
+        gcc_params = gcc_stage(config, run, params, model_cfg, source_train)
+    labels = None
+    if want & {"pseudo_label", "adapt"} or (want & {"evaluate"} and run.done("pseudo_label")):
+        labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"])
+        st = labels_summary(labels)
+        _say(f"  pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
+             f"{st['excluded_anchors']} anchors excluded")
+    methods = {"source_only": params} if "evaluate" in want else {}
+    notes = []
+    if want & {"adapt"} or ("evaluate" in want and run.done("adapt")):
+        pair_labels = labels.to_pair_labels(len(target_view))
+        usable = int(np.sum(~np.asarray(labels.excluded)))
+        if usable < int(config.adapt.tuples_per_batch):
+            msg = (f"adaptation skipped: only {usable} target anchors have both a pseudo-positive "
+                   f"(beta >= {labels.alpha_pos}) and a pseudo-negative (beta <= {labels.alpha_neg}), fewer than one "
+                   f"batch of {int(config.adapt.tuples_per_batch)}; 'geoadapt' below is the source model")
+            _say("  WARNING " + msg)
+            notes.append(msg)
+            methods["geoadapt"] = params
+        else:
+            methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels)
+    if "supervised" in want or ("evaluate" in want and run.done("supervised")):
+        gt = mine_pairs(target_train.positions(), 3.0, 20.0)
+        methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised")
+    results = None
+    if "evaluate" in want:
+        results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,
+                                        labels, notes=notes)
+        _say(f"report: {paths['report']}  results: {paths['results']}  plots: {len(paths['plots'])} in "
+             f"{run.workdir / 'plots'}")
+    _say(f"done in {time.perf_counter() - t_start:.0f} s")
+    return results
+
+
+def labels_summary(labels) -> dict:
+    from geoadapt_jax import pseudo_labels as pl
+
+    return pl.statistics(labels)
