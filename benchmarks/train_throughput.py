@@ -1,0 +1,110 @@
+"""Train-step and forward throughput (clouds/s) and peak memory of the demo model, per cloud size.
+
+Each point count runs in its own subprocess so that its peak resident memory (ru_maxrss) is its
+own; XLA's compiled temp-buffer size is reported too. The first size is the baseline: the other
+rows give their throughput as a ratio to it, measured in the same run (the machine is noisy).
+
+    .venv/bin/python benchmarks/train_throughput.py [--points 1024 4096 8192] [--steps 5] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+
+def _measure(points: int, tuples: int, steps: int) -> dict:
+    import dataclasses
+    import resource
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    from geoadapt_jax.models import ModelConfig, embed, init_model
+    from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step
+
+    cfg = dataclasses.replace(ModelConfig.demo(), num_points=points)
+    b, c = 3 * tuples, 256
+    rng = np.random.default_rng(0)
+    xyz = jnp.asarray(rng.normal(size=(b, points, 3)).astype(np.float32) * [20, 20, 2])
+    mask = jnp.asarray(np.arange(points)[None] < int(points * 0.9)).repeat(b, 0)
+    pos = np.zeros((b, b), bool)
+    pos[np.arange(tuples), tuples + np.arange(tuples)] = True
+    batch = {
+        "xyz": xyz, "mask": mask, "pos_mask": jnp.asarray(pos), "neg_mask": jnp.asarray(~pos & ~np.eye(b, dtype=bool)),
+        "pairs": jnp.asarray(np.stack([np.arange(tuples), tuples + np.arange(tuples)], 1), jnp.int32),
+        "corr": jnp.asarray(rng.integers(0, int(points * 0.9), (tuples, c, 2)), jnp.int32),
+        "corr_valid": jnp.ones((tuples, c), bool),
+    }
+    tx = optax.adam(1e-3)
+    state = create_train_state(init_model(jax.random.key(0), cfg), tx, jax.random.key(1))
+    step = make_pretrain_step(cfg, StepConfig(num_neg=256), tx)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, batch)
+    jax.block_until_ready(m)
+    train_cps = steps * b / (time.perf_counter() - t0)
+
+    params = state.params
+    out = embed(params, cfg, xyz, mask)
+    jax.block_until_ready(out)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out = embed(params, cfg, xyz, mask)
+    jax.block_until_ready(out)
+    fwd_cps = steps * b / (time.perf_counter() - t0)
+    return {
+        "points": points, "batch": b, "train_clouds_s": train_cps, "forward_clouds_s": fwd_cps,
+        "compile_s": compile_s, "xla_temp_mib": (mem.temp_size_in_bytes if mem else 0) / 2**20,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "backend": jax.default_backend(),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, nargs="+", default=[1024, 4096, 8192])
+    ap.add_argument("--tuples", type=int, default=2, help="T; the batch holds 3T clouds")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--out", default=None, help="also write the markdown table here")
+    ap.add_argument("--_child", type=int, default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a._child is not None:
+        print(json.dumps(_measure(a._child, a.tuples, a.steps)))
+        return
+    rows = []
+    for n in a.points:
+        cmd = [sys.executable, __file__, "--_child", str(n), "--tuples", str(a.tuples), "--steps", str(a.steps)]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        print(rows[-1], flush=True)
+    base = rows[0]
+    lines = [
+        f"| points | batch | train clouds/s | x base | forward clouds/s | x base | train/forward | compile s | XLA temp MiB | peak RSS MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['points']} | {r['batch']} | {r['train_clouds_s']:.1f} | {r['train_clouds_s'] / base['train_clouds_s']:.2f} | "
+            f"{r['forward_clouds_s']:.1f} | {r['forward_clouds_s'] / base['forward_clouds_s']:.2f} | "
+            f"{r['train_clouds_s'] / r['forward_clouds_s']:.2f} | {r['compile_s']:.1f} | {r['xla_temp_mib']:.0f} | {r['peak_rss_mib']:.0f} |"
+        )
+    table = "\n".join(lines)
+    print(table)
+    if a.out:
+        with open(a.out, "w", encoding="utf-8") as f:
+            f.write(table + "\n")
+
+
+if __name__ == "__main__":
+    main()

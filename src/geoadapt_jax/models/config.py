@@ -1,0 +1,99 @@
+"""Hyperparameters of the place-recognition network, as a frozen (hashable) dataclass.
+
+A `ModelConfig` is passed to jitted functions as a static argument; experiment configs hold the
+same fields in an ml-collections `ConfigDict` and convert with `ModelConfig.from_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+def _tuplify(x):
+    if isinstance(x, (list, tuple)):
+        return tuple(_tuplify(v) for v in x)
+    return x
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Padded-point PointNet++-style multi-headed model.
+
+    num_points: N, the padded capacity of every input cloud.
+    sa_centres: centres kept by farthest-point sampling at each set-abstraction level.
+    sa_k: neighbours grouped around each centre, per level.
+    sa_radius: per level, a ball-query radius in metres, or None for plain kNN grouping
+      (kNN adapts to the sparse, range-dependent density of LiDAR scans; a ball needs tuning).
+    sa_mlps: per level, widths of the shared point MLP applied to (relative xyz, features).
+    fp_mlps: per level, coarsest first, widths of the feature-propagation MLP that brings
+      features one level finer (len == len(sa_centres)); the last one ends at input resolution.
+    interp_k: neighbours of the inverse-distance interpolation in feature propagation.
+    local_dim: dimension of the dense per-point local features l (paper: 16).
+    local_normalize: L2-normalise l. Off by default: the paper's hardest-contrastive loss puts
+      absolute margins (m_p = 0.1, m_n = 2.0) on squared distances of raw features, and unit-norm
+      16-d features cannot keep every sampled negative 2.0 (squared) away, so the loss stalls.
+    global_mlp: hidden widths of the shallow global decoder before its last layer.
+    global_dim: dimension of the global descriptor g (paper: 256).
+    global_normalize: L2-normalise g (off by default: the paper retrieves by plain L2 of g).
+    gem_p_init, gem_eps: GeM pooling's learnable exponent's initial value and clamp floor.
+    coord_scale: metres per unit of the coordinates fed to the MLPs (keeps inputs O(1)).
+    layer_norm: LayerNorm after each hidden Dense (per point, so padding cannot leak in).
+    """
+
+    num_points: int = 1024
+    sa_centres: tuple = (256, 64)
+    sa_k: tuple = (16, 16)
+    sa_radius: tuple = (None, None)
+    sa_mlps: tuple = ((32, 64), (64, 128))
+    fp_mlps: tuple = ((64,), (32,))
+    interp_k: int = 3
+    local_dim: int = 16
+    local_normalize: bool = False
+    global_mlp: tuple = (256,)
+    global_dim: int = 256
+    global_normalize: bool = False
+    gem_p_init: float = 3.0
+    gem_eps: float = 1e-6
+    coord_scale: float = 10.0
+    layer_norm: bool = True
+
+    def __post_init__(self):
+        for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp"):
+            object.__setattr__(self, name, _tuplify(getattr(self, name)))
+        levels = len(self.sa_centres)
+        if not (len(self.sa_k) == len(self.sa_radius) == len(self.sa_mlps) == len(self.fp_mlps) == levels):
+            raise ValueError(
+                "ModelConfig: sa_centres, sa_k, sa_radius, sa_mlps and fp_mlps must have one entry per "
+                f"level; got lengths {len(self.sa_centres)}, {len(self.sa_k)}, {len(self.sa_radius)}, "
+                f"{len(self.sa_mlps)}, {len(self.fp_mlps)}"
+            )
+        sizes = (self.num_points,) + tuple(self.sa_centres)
+        if any(b > a for a, b in zip(sizes, sizes[1:])):
+            raise ValueError(f"ModelConfig: centres must not grow from level to level; got num_points then {sizes[1:]}")
+
+    @classmethod
+    def from_config(cls, cd: Any) -> "ModelConfig":
+        """From an ml-collections ConfigDict (or a plain dict); unknown keys are an error."""
+        d = dict(cd.to_dict() if hasattr(cd, "to_dict") else cd)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"ModelConfig.from_config: unknown fields {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def tiny(cls, num_points: int = 128) -> "ModelConfig":
+        """A few-thousand-parameter model for tests."""
+        return cls(
+            num_points=num_points, sa_centres=(32, 8), sa_k=(8, 8), sa_radius=(None, None),
+            sa_mlps=((16,), (32,)), fp_mlps=((16,), (16,)), global_mlp=(32,), global_dim=32,
+        )
+
+    @classmethod
+    def demo(cls) -> "ModelConfig":
+        """The default cheap model (~1024 points a cloud) of the synthetic demo."""
+        return cls()

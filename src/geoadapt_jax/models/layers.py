@@ -1,0 +1,163 @@
+"""Building blocks of the padded-point encoder/decoders: pure per-cloud geometry + thin modules.
+
+The geometry (sampling, grouping, interpolation weights) is written for one cloud and vmapped
+over the batch; the Flax modules only hold Dense weights, which act on the last axis and so
+need no vmap. Every function takes the validity masks and guarantees that masked rows never
+reach an unmasked output: neighbours are chosen among valid points only, pooling and
+interpolation weight invalid entries by zero, and invalid output rows are set to zero.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from geoadapt_jax import ops
+
+
+def canonical_fps(xyz: jax.Array, mask: jax.Array, num_samples: int):
+    """Farthest-point sampling started from a point chosen by geometry, not by storage order.
+
+    FPS is permutation-invariant except for its first pick; starting from the valid point
+    farthest from the valid centroid (ties have measure zero) makes the chosen set independent
+    of the order of the input rows, so the global descriptor is too.
+
+    xyz: [N, 3] float32 metres; mask: [N] bool. Returns (idx [S] int32 into xyz, valid [S] bool).
+    """
+    m = mask.astype(xyz.dtype)
+    centroid = jnp.sum(xyz * m[:, None], axis=0) / jnp.maximum(jnp.sum(m), 1.0)
+    d2 = jnp.sum((xyz - centroid) ** 2, axis=-1)
+    start = jnp.argmax(jnp.where(mask, d2, -1.0))
+    # Rotate the rows so that `start` comes first: ops.farthest_point_sampling begins with the
+    # first valid row; map the picks back through the same rotation.
+    order = (jnp.arange(xyz.shape[0]) + start) % xyz.shape[0]
+    idx, valid = ops.farthest_point_sampling(xyz[order], mask[order], num_samples)
+    return order[idx].astype(jnp.int32), valid
+
+
+def group(xyz: jax.Array, mask: jax.Array, centres: jax.Array, k: int, radius):
+    """Neighbours of each centre among the valid points: kNN (radius None) or ball query.
+
+    xyz: [N, 3]; mask: [N] bool; centres: [S, 3]. Returns (idx [S, k] int32, valid [S, k] bool).
+    """
+    if radius is None:
+        idx, _, valid = ops.knn(centres, xyz, mask, k)
+    else:
+        idx, valid = ops.ball_query(centres, xyz, mask, float(radius), k)
+    return idx, valid
+
+
+def interpolation_weights(fine: jax.Array, coarse: jax.Array, coarse_mask: jax.Array, k: int):
+    """Inverse-distance weights of the k nearest valid coarse points of every fine point.
+
+    fine: [N, 3]; coarse: [S, 3]; coarse_mask: [S] bool.
+    Returns (idx [N, k] int32, w [N, k] float32): rows sum to 1, or to 0 where no coarse point is valid.
+    """
+    k = min(k, coarse.shape[0])
+    idx, d2, valid = ops.knn(fine, coarse, coarse_mask, k)
+    w = jnp.where(valid, 1.0 / (jnp.sqrt(jnp.maximum(d2, 0.0)) + 1e-8), 0.0)
+    return idx, w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), 1e-12)
+
+
+def masked_max(x: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
+    """Max over `axis` of the valid entries; 0 where none is valid. x: [..., K, C], valid: [..., K]."""
+    neg = jnp.finfo(x.dtype).min
+    out = jnp.max(jnp.where(valid[..., None], x, neg), axis=axis)
+    return jnp.where(jnp.any(valid, axis=axis)[..., None], out, 0.0)
+
+
+class SharedMLP(nn.Module):
+    """Dense layers applied to every point independently (ReLU, optional LayerNorm)."""
+
+    widths: Sequence[int]
+    layer_norm: bool = True
+    final_activation: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        for i, w in enumerate(self.widths):
+            x = nn.Dense(w, name=f"dense_{i}")(x)
+            last = i == len(self.widths) - 1
+            if not last or self.final_activation:
+                if self.layer_norm:
+                    x = nn.LayerNorm(name=f"norm_{i}")(x)
+                x = nn.relu(x)
+        return x
+
+
+class SetAbstraction(nn.Module):
+    """One PointNet++ level: FPS centres, group neighbours, shared MLP, masked max-pool.
+
+    Inputs (batched): xyz [B, N, 3], mask [B, N], feat [B, N, C].
+    Outputs: centres [B, S, 3], centre mask [B, S], features [B, S, widths[-1]] (0 where masked).
+    """
+
+    num_centres: int
+    k: int
+    radius: float | None
+    widths: Sequence[int]
+    coord_scale: float
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, xyz, mask, feat):
+        k = min(self.k, xyz.shape[1])
+        cidx, cvalid = jax.vmap(functools.partial(canonical_fps, num_samples=self.num_centres))(xyz, mask)
+        take = jax.vmap(lambda a, i: a[i])
+        centres = take(xyz, cidx)
+        nidx, nvalid = jax.vmap(functools.partial(group, k=k, radius=self.radius))(xyz, mask, centres)
+        rel = (take(xyz, nidx) - centres[:, :, None, :]) / self.coord_scale  # [B, S, k, 3]
+        h = jnp.concatenate([rel, take(feat, nidx)], axis=-1)
+        h = SharedMLP(self.widths, self.layer_norm, name="mlp")(h)
+        cmask = cvalid & jnp.any(nvalid, axis=-1)
+        out = masked_max(h, nvalid, axis=2)
+        centres = jnp.where(cmask[..., None], centres, 0.0)
+        return centres, cmask, jnp.where(cmask[..., None], out, 0.0)
+
+
+class FeaturePropagation(nn.Module):
+    """Bring coarse features to finer points (inverse-distance kNN) and fuse the skip features.
+
+    fine_xyz [B, N, 3], fine_mask [B, N], skip [B, N, Cs], coarse_xyz [B, S, 3],
+    coarse_mask [B, S], coarse_feat [B, S, Cc] -> [B, N, widths[-1]] (0 where fine_mask is False).
+    """
+
+    widths: Sequence[int]
+    k: int = 3
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, fine_xyz, fine_mask, skip, coarse_xyz, coarse_mask, coarse_feat):
+        idx, w = jax.vmap(functools.partial(interpolation_weights, k=self.k))(fine_xyz, coarse_xyz, coarse_mask)
+        gathered = jax.vmap(lambda a, i: a[i])(coarse_feat, idx)  # [B, N, k, Cc]
+        interp = jnp.sum(gathered * w[..., None], axis=2)
+        h = SharedMLP(self.widths, self.layer_norm, name="mlp")(jnp.concatenate([interp, skip], axis=-1))
+        return jnp.where(fine_mask[..., None], h, 0.0)
+
+
+class GeM(nn.Module):
+    """Generalised-mean pooling over the valid rows, learnable p (MinkLoc3D / Radenovic et al.).
+
+    g = (mean_valid clamp(x, eps)^p)^(1/p), computed in log space (logsumexp) so that large p or
+    small activations neither overflow nor underflow. x: [B, S, C], mask: [B, S] -> [B, C];
+    a cloud without valid rows gives eps.
+    """
+
+    p_init: float = 3.0
+    eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x, mask):
+        p = self.param("p", lambda _: jnp.full((1,), self.p_init, jnp.float32))
+        # p below 1 stops being a mean-like pooling and p -> 0 divides by zero.
+        p = jnp.maximum(p, 1.0)
+        logx = jnp.log(jnp.maximum(x, self.eps))
+        count = jnp.maximum(jnp.sum(mask, axis=1), 1).astype(x.dtype)[:, None]  # [B, 1]
+        z = jnp.where(mask[..., None], p * logx, jnp.finfo(x.dtype).min)
+        lse = jax.nn.logsumexp(z, axis=1)
+        lse = jnp.where(jnp.any(mask, axis=1)[:, None], lse, p * jnp.log(self.eps))
+        return jnp.exp((lse - jnp.log(count)) / p)

@@ -1,0 +1,100 @@
+"""run_pretrain / run_adapt end to end on a small in-memory world: outputs, exact resume, freezing."""
+
+import json
+import os
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from geoadapt_jax.data.dataset import ScanDataset
+from geoadapt_jax.data.mining import mine_pairs
+from geoadapt_jax.models import LOCAL_DECODER
+from geoadapt_jax.train import read_checkpoint_meta, read_metrics, run_adapt, run_pretrain
+
+
+def _world_dataset():
+    rng = np.random.default_rng(0)
+    world = np.c_[rng.uniform(-40, 140, 600), rng.uniform(-30, 30, 600), rng.uniform(0, 5, 600)]
+    poses, seq, scans = [], [], {}
+    for run, dy in enumerate((0.0, 1.0)):
+        for x in np.arange(0.0, 100.1, 2.0):
+            t = np.eye(4)
+            t[:3, 3] = (x, dy, 0.0)
+            poses.append(t)
+            seq.append(run)
+    for i, t in enumerate(poses):
+        local = world - t[:3, 3]
+        near = local[np.linalg.norm(local[:, :2], axis=1) < 25]
+        scans[f"mem://{i}"] = np.c_[near, np.zeros(len(near))].astype(np.float32)
+    paths = list(scans)
+    return ScanDataset(
+        name="synthetic_test", paths=paths, timestamps=np.arange(len(paths), dtype=float), sequence=np.array(seq),
+        names=("00", "01"), reader=scans.__getitem__, splits={"train": np.arange(len(paths))}, poses=np.stack(poses),
+    )
+
+
+def _config(epochs, seed=0):
+    cd = ml_collections.ConfigDict()
+    cd.model = dict(num_points=64, sa_centres=(32, 8), sa_k=(8, 8), sa_radius=(None, None), sa_mlps=((16,), (32,)),
+                    fp_mlps=((16,), (16,)), global_mlp=(32,), global_dim=32)
+    cd.preprocess = dict(voxel_size=0.0, min_range=0.1, max_range=100.0, num_points=64, capacity=1024)
+    cd.augment = dict(rotation_max=0.1)
+    cd.pretrain = dict(epochs=epochs, lr=1e-3, decay_epochs=(1,), tuples_per_batch=2, steps_per_epoch=2, num_corr=32,
+                       num_neg=16, corr_icp=False, corr_max_dist=0.5, seed=seed, log_every=1, val_max_queries=8)
+    cd.adapt = dict(epochs=1, tuples_per_batch=2, steps_per_epoch=2, lr=1e-3, log_every=1)
+    return cd
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return _world_dataset()
+
+
+def _leaves(p):
+    return [np.asarray(x) for x in jax.tree.leaves(p)]
+
+
+@pytest.mark.slow  # about a minute of CPU: three short runs plus validation
+def test_pretrain_outputs_and_exact_resume(dataset, tmp_path):
+    full = run_pretrain(_config(2), dataset, dataset, str(tmp_path / "full"))
+    # A run stopped after its first epoch's checkpoint, then started again for two epochs.
+    part = str(tmp_path / "part")
+    run_pretrain(_config(1), dataset, None, part)
+    resumed = run_pretrain(_config(2), dataset, None, part)
+    for a, b in zip(_leaves(full), _leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
+    # Control: another seed ends elsewhere (so the equality above is not vacuous).
+    other = run_pretrain(_config(1, seed=1), dataset, None, str(tmp_path / "other"))
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(full), _leaves(other)))
+
+    val = json.load(open(tmp_path / "full" / "pretrain_val.json"))
+    assert set(val) >= {"untrained", "trained"} and 0.0 <= val["trained"]["R@1"] <= 100.0
+    recs = read_metrics(tmp_path / "full" / "metrics.jsonl")
+    steps = [r for r in recs if "loss" in r]
+    assert len(steps) == 4 and all(np.isfinite(r["loss"]) and r["local/num_corr"] > 0 for r in steps)
+    assert steps[0]["lr"] == pytest.approx(1e-3) and steps[-1]["lr"] == pytest.approx(1e-4)
+    meta = read_checkpoint_meta(tmp_path / "full" / "checkpoints" / "pretrain")
+    assert meta["model"]["num_points"] == 64 and meta["preprocess"]["num_points"] == 64 and "package_version" in meta
+    assert sorted(os.listdir(tmp_path / "full" / "checkpoints" / "pretrain"))[0] in ("2", "4", "config.json")
+
+    # Target re-training from these weights: the local decoder is left exactly as it was.
+    view = dataset.without_poses()
+    labels = mine_pairs(dataset.positions(), 3.0, 20.0)
+    adapted = run_adapt(_config(1), view, labels, full, str(tmp_path / "full"))
+    for a, b in zip(_leaves(adapted[LOCAL_DECODER]), _leaves(full[LOCAL_DECODER])):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(adapted["encoder"]), _leaves(full["encoder"])))
+    assert (tmp_path / "full" / "checkpoints" / "adapt").is_dir()
+
+
+def test_bad_config_fields(dataset, tmp_path):
+    cd = _config(1)
+    cd.pretrain.lrr = 1.0
+    with pytest.raises(ValueError, match="unknown config fields"):
+        run_pretrain(cd, dataset, None, str(tmp_path))
+    cd = _config(1)
+    cd.preprocess.num_points = 32
+    with pytest.raises(ValueError, match="must equal model.num_points"):
+        run_pretrain(cd, dataset, None, str(tmp_path))
