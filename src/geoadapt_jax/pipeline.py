@@ -74,7 +74,7 @@ def load_params(path: pathlib.Path):
 def jax_to_numpy(tree):
     import jax
 
-    return jax.tree.map(np.asarray, tree)
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
 
 
 # ---------------------------------------------------------------------------------- datasets
@@ -193,7 +193,9 @@ def pretrain_stage(config, run: Run, source_train, source_val):
         return load_params(run.params_path("pretrain"))
     _say(f"stage pretrain: {len(source_train)} source scans, {config.pretrain.epochs} epochs")
     t0 = time.perf_counter()
-    params = run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir))
+    # Host copies: the training steps donate their state, so device buffers handed to a later
+    # stage could be consumed by it.
+    params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir)))
     save_params(run.params_path("pretrain"), params)
     val = {}
     vp = run.workdir / "pretrain_val.json"
@@ -213,8 +215,8 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train):
         return load_params(run.params_path("gcc"))
     _say("stage gcc: training the Geometric Consistency Classifier on source pairs (encoder frozen)")
     t0 = time.perf_counter()
-    gcc_params = run_gcc_training(stage_config(config, "source"), model_params, model_cfg, source_train,
-                                  str(run.workdir))
+    gcc_params = jax_to_numpy(run_gcc_training(stage_config(config, "source"), model_params, model_cfg,
+                                               source_train, str(run.workdir)))
     save_params(run.params_path("gcc"), gcc_params)
     val = {}
     vp = run.workdir / "gcc_val.json"
@@ -256,7 +258,8 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
         return load_params(run.params_path(name))
     _say(f"stage {name}: re-training on {len(target_view)} target clouds, {config.adapt.epochs} epochs")
     t0 = time.perf_counter()
-    params = run_adapt(stage_config(config, "target"), target_view, labels, init_params, str(run.workdir), name=name)
+    params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
+                                    str(run.workdir), name=name))
     save_params(run.params_path(name), params)
     run.mark(name, time.perf_counter() - t0)
     return params
