@@ -2,6 +2,7 @@
 
 from geoadapt_jax.train.adapt import run_adapt
 from geoadapt_jax.train.checkpoint import CheckpointManager, read_checkpoint_meta
+from geoadapt_jax.train.gcc_stage import run_gcc_training
 from geoadapt_jax.train.correspondences import CorrespondenceConfig, batch_correspondences, find_correspondences
 from geoadapt_jax.train.metrics import MetricsWriter, Progress, read_metrics
 from geoadapt_jax.train.pretrain import StepConfig, make_pretrain_step, make_train_step, pretrain_loss, run_pretrain
@@ -11,6 +12,7 @@ from geoadapt_jax.train.state import TrainState, create_train_state, step_key
 __all__ = [
     "CheckpointManager", "CorrespondenceConfig", "MetricsWriter", "Progress", "StepConfig", "TrainState",
     "batch_correspondences", "cosine", "create_train_state", "find_correspondences", "make_pretrain_step",
-    "make_train_step", "pretrain_loss", "read_checkpoint_meta", "read_metrics", "run_adapt", "run_pretrain",
+    "make_train_step", "pretrain_loss", "read_checkpoint_meta", "read_metrics", "run_adapt", "run_gcc_training",
+    "run_pretrain",
     "step_decay", "step_key",
 ]

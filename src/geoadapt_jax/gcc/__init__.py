@@ -1,0 +1,56 @@
+"""Geometric Consistency Classifier (GCC): spectral geometric verification as a JAX library.
+
+Pure functions, each usable under `jit`, `vmap` and `grad`; see docs/gcc.md for a guide.
+"""
+
+from geoadapt_jax.gcc.batched import (
+    auto_chunk_size,
+    chunked_vmap,
+    pair_profiles,
+    score_pairs,
+    score_pairs_logits,
+    sgv_scores,
+)
+from geoadapt_jax.gcc.classifier import (
+    GCCConfig,
+    from_config,
+    gcc_logit,
+    init_gcc,
+    pair_likelihood,
+    pair_logit,
+    pair_profile,
+)
+from geoadapt_jax.gcc.core import (
+    consistency_matrix,
+    consistency_matvec,
+    inlier_profile,
+    leading_eigenvector,
+    leading_eigenvector_blockwise,
+    match_features,
+    select_correspondences,
+    sgv_score,
+)
+
+__all__ = [
+    "GCCConfig",
+    "auto_chunk_size",
+    "chunked_vmap",
+    "consistency_matrix",
+    "consistency_matvec",
+    "from_config",
+    "gcc_logit",
+    "init_gcc",
+    "inlier_profile",
+    "leading_eigenvector",
+    "leading_eigenvector_blockwise",
+    "match_features",
+    "pair_likelihood",
+    "pair_logit",
+    "pair_profile",
+    "pair_profiles",
+    "score_pairs",
+    "score_pairs_logits",
+    "select_correspondences",
+    "sgv_score",
+    "sgv_scores",
+]
