@@ -1,0 +1,378 @@
+"""`geoadapt`: the command-line tool for your own robot's data.
+
+    geoadapt describe DIR [--poses FILE]                          what is in a folder of scans
+    geoadapt embed    --checkpoint B --data DIR --out FILE.npz    global descriptors
+    geoadapt evaluate --checkpoint B --data DIR --poses FILE      intra-sequence F1-max and R@1
+    geoadapt adapt    --checkpoint B --data DIR --workdir W       GeoAdapt on unlabelled scans
+    geoadapt index    --checkpoint B --data DIR --out edges.g2o   streaming loop closures
+
+B is a bundle (`checkpoints.save_bundle`, or W/bundle written by `geoadapt adapt`) or a training
+workdir. Every command preprocesses with the bundle's own settings; passing a different
+``--voxel-size`` / ``--num-points`` / ``--min-range`` / ``--max-range`` stops with a message
+naming both values before any work. Every result line is printed with its protocol (radius, time
+window, top-k, where the ground truth came from).
+
+This module only parses arguments and prints; the work is done by the library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+import numpy as np
+
+# (beams, top elevation deg, bottom elevation deg), from the sensors' published fields of view.
+SENSOR_TABLE = {
+    "Velodyne HDL-64E": (64, 2.0, -24.9),
+    "Ouster OS1-64": (64, 16.6, -16.6),
+    "Velodyne HDL-32E": (32, 10.67, -30.67),
+    "Velodyne VLP-16": (16, 15.0, -15.0),
+}
+
+
+def _say(*a):
+    print(*a, flush=True)
+
+
+# ----------------------------------------------------------------------------- sensor layout
+_COMMON_BEAMS = (8, 16, 32, 40, 64, 128)
+
+
+def ring_count(points: np.ndarray) -> int:
+    """Rings of a scan stored ring after ring (KITTI, the simulator), from azimuth wrap-arounds.
+
+    A ring that starts at the azimuth seam adds no wrap of its own (wraps = rings - 1); one that
+    starts elsewhere crosses the seam once (wraps = rings). Of the two, a common beam count wins.
+    """
+    az = np.arctan2(points[:, 1], points[:, 0])
+    wraps = int(np.sum(np.abs(np.diff(az)) > np.pi))
+    return wraps if wraps in _COMMON_BEAMS and wraps + 1 not in _COMMON_BEAMS else wraps + 1
+
+
+def elevation_peaks(points_list, min_horizontal_range: float = 1.0, bin_deg: float = 0.05):
+    """Distinct beam elevations from a histogram of elevation angles -> (count, top, bottom) deg."""
+    from scipy.signal import find_peaks
+
+    el = []
+    for p in points_list:
+        r = np.linalg.norm(p[:, :2], axis=1)
+        keep = r > min_horizontal_range
+        el.append(np.degrees(np.arctan2(p[keep, 2], r[keep])))
+    el = np.concatenate(el) if el else np.zeros(0)
+    if el.size < 100:
+        return 0, float("nan"), float("nan")
+    bins = np.arange(-60.0, 60.0 + bin_deg, bin_deg)
+    h, _ = np.histogram(el, bins)
+    hs = np.convolve(h, [0.25, 0.5, 0.25], mode="same")
+    pk, _ = find_peaks(hs, distance=4, prominence=0.3 * np.median(hs[hs > 0]))
+    return int(pk.size), float(np.percentile(el, 99.9)), float(np.percentile(el, 0.1))
+
+
+def detect_sensor(points_list) -> dict:
+    """Estimate beams and vertical field of view; match them to SENSOR_TABLE.
+
+    Ring-ordered scans (consistent azimuth wrap counts) give the beam count directly; otherwise
+    the elevation-angle histogram's peaks are counted (less reliable on real scans, where each
+    laser's offset from the centre spreads its elevations).
+    """
+    rings = [ring_count(p) for p in points_list if p.shape[0] > 100]
+    peaks, top, bottom = elevation_peaks(points_list)
+    ring_ordered = len(rings) > 0 and 8 <= np.median(rings) <= 256 and (np.ptp(rings) <= 0.25 * np.median(rings))
+    beams = int(np.median(rings)) if ring_ordered else peaks
+    method = "ring order (azimuth wrap-arounds)" if ring_ordered else "elevation-angle histogram peaks"
+
+    def cost(spec):
+        b, t, bt = spec
+        return abs(np.log2(max(beams, 1) / b)) + (abs(top - t) + abs(bottom - bt)) / 10.0
+
+    best = min(SENSOR_TABLE, key=lambda k: cost(SENSOR_TABLE[k]))
+    return {"beams": beams, "method": method, "histogram_peaks": peaks, "top_deg": top, "bottom_deg": bottom,
+            "match": best, "match_cost": float(cost(SENSOR_TABLE[best]))}
+
+
+# ----------------------------------------------------------------------------- helpers
+def _load_data(args, with_poses: bool):
+    from geoadapt_jax.data import load_folder
+
+    poses = getattr(args, "poses", None) if with_poses else None
+    return load_folder(args.data if hasattr(args, "data") else args.dir, poses=poses, times=getattr(args, "times", None),
+                       suffix=getattr(args, "suffix", None))
+
+
+def _bundle(args):
+    from geoadapt_jax.checkpoints import bundle_summary, check_preprocessing, load_bundle
+
+    b = load_bundle(args.checkpoint)
+    _say(f"model: {bundle_summary(b)}")
+    wanted = {k: getattr(args, k) for k in ("voxel_size", "num_points", "min_range", "max_range") if getattr(args, k, None) is not None}
+    if wanted:
+        check_preprocessing(b, dataclasses.replace(b.preprocess_cfg, **wanted))
+    return b
+
+
+def _add_data_args(p, poses: bool = True):
+    p.add_argument("--data", required=True, help="folder of scans (.bin KITTI float32 x4, .pcd, .ply, .npy)")
+    p.add_argument("--times", default=None, help="optional times file, one time (s) a line (default: file names)")
+    p.add_argument("--suffix", default=None, help="scan file suffix when the folder holds several kinds")
+    if poses:
+        p.add_argument("--poses", default=None, help="pose file: KITTI rows (3x4 T_world_sensor) or CSV t,x,y,z,qx,qy,qz,qw")
+
+
+def _add_model_args(p):
+    p.add_argument("--checkpoint", required=True, help="bundle folder (or a training workdir)")
+    p.add_argument("--batch-size", type=int, default=8)
+    for name, typ in (("voxel-size", float), ("num-points", int), ("min-range", float), ("max-range", float)):
+        p.add_argument(f"--{name}", type=typ, default=None,
+                       help="must equal the bundle's value (checked before any work); default: the bundle's")
+
+
+# ----------------------------------------------------------------------------- describe
+def cmd_describe(args) -> int:
+    from tqdm.auto import tqdm
+
+    ds = _load_data(args, with_poses=True)
+    n = len(ds)
+    pick = np.unique(np.linspace(0, n - 1, min(n, args.max_scans)).round().astype(int))
+    counts, ranges, v01, v05, sample = [], [], [], [], []
+    for i in tqdm(pick, desc="reading scans", unit="scan"):
+        p = ds.load(i)
+        p = p[np.isfinite(p[:, :3]).all(axis=1)]
+        counts.append(p.shape[0])
+        r = np.linalg.norm(p[:, :3], axis=1)
+        ranges.append(np.percentile(r, [1, 50, 99]) if r.size else np.full(3, np.nan))
+        v01.append(np.unique(np.floor(p[:, :3] / 0.1).astype(np.int64), axis=0).shape[0])
+        v05.append(np.unique(np.floor(p[:, :3] / 0.5).astype(np.int64), axis=0).shape[0])
+        if len(sample) < 5:
+            sample.append(p)
+    counts, ranges = np.asarray(counts), np.asarray(ranges)
+    dt = np.diff(ds.timestamps)
+    _say(f"folder: {args.dir}  ({n} scans; statistics over {pick.size} evenly spaced)")
+    _say(f"time span: {ds.timestamps[-1] - ds.timestamps[0]:.1f} s, median {np.median(dt) if dt.size else float('nan'):.3f} s between scans")
+    _say(f"points per scan: min {counts.min():,}  median {int(np.median(counts)):,}  max {counts.max():,}")
+    _say(f"range (m): 1st pct {np.nanmedian(ranges[:, 0]):.1f}, median {np.nanmedian(ranges[:, 1]):.1f}, "
+         f"99th pct {np.nanmedian(ranges[:, 2]):.1f}")
+    _say(f"density: median occupied voxels per scan {int(np.median(v01)):,} at 0.1 m, {int(np.median(v05)):,} at 0.5 m")
+    s = detect_sensor(sample)
+    _say(f"sensor layout: {s['beams']} beams by {s['method']}; elevation {s['bottom_deg']:.1f} to {s['top_deg']:.1f} deg; "
+         f"closest match {s['match']} {SENSOR_TABLE[s['match']]} (mismatch cost {s['match_cost']:.2f}; < 0.5 is a good match)")
+    if ds.poses is not None:
+        pos = ds.positions()
+        t = ds.timestamps
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(pos).query_pairs(args.radius, output_type="ndarray")
+        if pairs.size:
+            pairs = pairs[np.abs(t[pairs[:, 0]] - t[pairs[:, 1]]) > args.time_window]
+        scans = np.unique(pairs.max(axis=1) if pairs.size else np.zeros(0, int))
+        length = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+        _say(f"trajectory: {length:.1f} m; revisits: {pairs.shape[0]} pairs, {scans.size} scans with an older scan "
+             f"within {args.radius} m [protocol: radius {args.radius} m, separated by more than {args.time_window} s; "
+             f"ground truth: {args.poses}]")
+    else:
+        _say("revisits: no poses given (--poses FILE to count them)")
+    return 0
+
+
+# ----------------------------------------------------------------------------- embed
+def cmd_embed(args) -> int:
+    from geoadapt_jax.embedding import embed_clouds
+
+    b = _bundle(args)
+    ds = _load_data(args, with_poses=False)
+    emb = embed_clouds(b.params, b.model_cfg, ds, np.arange(len(ds)), b.preprocess_cfg, batch_size=args.batch_size,
+                       with_local=False, keep_clouds=False, desc="embed")
+    out = os.path.abspath(args.out)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    tmp = out + ".tmp.npz"
+    np.savez(tmp, descriptors=emb["global"], timestamps=ds.timestamps, files=np.asarray([os.path.basename(p) for p in ds.paths]))
+    os.replace(tmp, out)
+    _say(f"wrote {out}: descriptors [{emb['global'].shape[0]}, {emb['global'].shape[1]}] float32, timestamps, files "
+         f"[protocol: preprocessing of the bundle, voxel {b.preprocess_cfg.voxel_size} m, {b.preprocess_cfg.num_points} points]")
+    return 0
+
+
+# ----------------------------------------------------------------------------- evaluate
+def cmd_evaluate(args) -> int:
+    from geoadapt_jax.embedding import embed_clouds
+    from geoadapt_jax.eval import evaluate_intra_sequence
+
+    if args.poses is None:
+        _say("evaluate needs ground truth: pass --poses FILE (KITTI rows of T_world_sensor or CSV t,x,y,z,qx,qy,qz,qw)")
+        return 2
+    b = _bundle(args)
+    ds = _load_data(args, with_poses=True)
+    emb = embed_clouds(b.params, b.model_cfg, ds, np.arange(len(ds)), b.preprocess_cfg, batch_size=args.batch_size,
+                       with_local=False, keep_clouds=False, desc="embed")
+    r = evaluate_intra_sequence(emb["global"], ds.positions(), ds.timestamps, time_window=args.time_window,
+                                revisit_radius=args.radius)
+    _say(f"F1max {r['F1max']:.3f}  R@1 {r['R@1']:.2f}%  ({r['num_queries']} queries, {r['num_revisits']} revisits) "
+         f"[protocol: intra-sequence, top-1 by L2 among scans at least {args.time_window} s older, revisit radius "
+         f"{args.radius} m, false positive beyond 20 m, F1 over 1000 thresholds; ground truth: {args.poses}]")
+    return 0
+
+
+# ----------------------------------------------------------------------------- adapt
+def adapt_config(bundle, args):
+    """The experiment-config view `pipeline.pseudo_label_stage` / `adapt_stage` read."""
+    import ml_collections
+
+    c = ml_collections.ConfigDict()
+    c.seed = int(args.seed)
+    c.embed_batch = int(args.batch_size)
+    c.model = bundle.model_cfg.to_dict()
+    c.preprocess = ml_collections.ConfigDict({"target": dataclasses.asdict(bundle.preprocess_cfg),
+                                              "source": dataclasses.asdict(bundle.preprocess_cfg)})
+    c.augment = ml_collections.ConfigDict(dict(enabled=True))
+    c.pretrain = ml_collections.ConfigDict()
+    c.gcc = ml_collections.ConfigDict()
+    c.pseudo = ml_collections.ConfigDict(dict(k=int(args.k), alpha_pos=float(args.alpha_pos), alpha_neg=float(args.alpha_neg),
+                                              pair_chunk=int(args.pair_chunk)))
+    adapt = dict(epochs=int(args.epochs), lr=float(args.lr), decay_epochs=tuple(int(e) for e in args.decay_epochs),
+                 tuples_per_batch=int(args.tuples_per_batch), seed=int(args.seed))
+    if args.steps_per_epoch is not None:
+        adapt["steps_per_epoch"] = int(args.steps_per_epoch)
+    c.adapt = ml_collections.ConfigDict(adapt)
+    return c
+
+
+def cmd_adapt(args) -> int:
+    from geoadapt_jax import pipeline, pseudo_labels
+    from geoadapt_jax.checkpoints import save_bundle
+    from geoadapt_jax.data import load_folder
+
+    b = _bundle(args)
+    if b.gcc_params is None:
+        _say(f"{args.checkpoint}: the bundle has no GCC; adaptation needs the classifier trained on a labelled source")
+        return 2
+    # Adaptation never reads poses, even when a pose file lies in the folder.
+    view = load_folder(args.data, poses=None, times=args.times, suffix=args.suffix).without_poses()
+    k = min(int(args.k), len(view) - 1)
+    if k < 1:
+        _say(f"{args.data}: adaptation needs at least 2 scans, found {len(view)}")
+        return 2
+    args.k = k
+    config = adapt_config(b, args)
+    run = pipeline.Run(args.workdir)
+    labels = pipeline.pseudo_label_stage(config, run, b.params, b.model_cfg, b.gcc_params, b.gcc_cfg, view, b.preprocess_cfg)
+    st = pseudo_labels.statistics(labels)
+    _say(f"pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
+         f"{st['excluded_anchors']} excluded [protocol: top-{k} by L2, beta >= {args.alpha_pos} positive, "
+         f"<= {args.alpha_neg} negative; no ground truth read]")
+    if st["anchors"] == 0:
+        _say("no anchor has both a positive and a negative: nothing to re-train on (lower --alpha-pos, raise --alpha-neg, "
+             "or check the GCC with `geoadapt index`); the bundle is copied unchanged")
+        params = b.params
+    else:
+        params = pipeline.adapt_stage(config, run, b.params, view, labels.to_pair_labels(len(view)))
+    out = save_bundle(os.path.join(args.workdir, "bundle"), b.model_cfg, b.preprocess_cfg, params, b.gcc_cfg, b.gcc_params,
+                      meta={"adapted_from": b.path, "target_folder": os.path.abspath(args.data), "epochs": int(args.epochs),
+                            "pseudo_labels": st})
+    _say(f"wrote adapted bundle {out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- index
+def cmd_index(args) -> int:
+    from tqdm.auto import tqdm
+
+    from geoadapt_jax.index import LoopClosureIndex, write_g2o
+    from geoadapt_jax.registration import RegistrationConfig
+
+    b = _bundle(args)
+    ds = _load_data(args, with_poses=False)
+    if b.gcc_params is None:
+        _say(f"{args.checkpoint}: the bundle has no GCC; the index verifies candidates with it (train one on a labelled source)")
+        return 2
+    idx = LoopClosureIndex(b, time_window=args.time_window, top_k=args.top_k, beta_threshold=args.beta_threshold,
+                           features=args.features, registration=RegistrationConfig(), icp=args.icp)
+    for i in tqdm(range(len(ds)), desc="index", unit="scan"):
+        idx.add_and_query(ds.load(i), float(ds.timestamps[i]))
+    closures = idx.loop_closures()
+    count = write_g2o(args.out, closures, sigma_t=args.sigma_t, sigma_r_deg=args.sigma_r)
+    if args.save_index:
+        idx.save(args.save_index)
+    _say(f"wrote {count} loop closures to {args.out} ({len(ds)} scans, {idx.bytes_per_scan:,} bytes a stored scan) "
+         f"[protocol: top-{args.top_k} by L2 excluding scans within {args.time_window} s, accepted at beta >= "
+         f"{args.beta_threshold}, {args.features} local features; no ground truth used]")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="geoadapt", description="GeoAdapt place recognition on your own LiDAR data.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("describe", help="scans, points, range, density, sensor layout, revisits")
+    d.add_argument("dir")
+    d.add_argument("--poses", default=None)
+    d.add_argument("--times", default=None)
+    d.add_argument("--suffix", default=None)
+    d.add_argument("--max-scans", type=int, default=200, help="scans read for the statistics (evenly spaced)")
+    d.add_argument("--radius", type=float, default=3.0)
+    d.add_argument("--time-window", type=float, default=30.0)
+    d.set_defaults(fn=cmd_describe)
+
+    e = sub.add_parser("embed", help="global descriptors of every scan")
+    _add_model_args(e)
+    _add_data_args(e, poses=False)
+    e.add_argument("--out", required=True)
+    e.set_defaults(fn=cmd_embed)
+
+    v = sub.add_parser("evaluate", help="intra-sequence F1-max and R@1 (needs poses)")
+    _add_model_args(v)
+    _add_data_args(v)
+    v.add_argument("--time-window", type=float, default=30.0)
+    v.add_argument("--radius", type=float, default=3.0)
+    v.set_defaults(fn=cmd_evaluate)
+
+    a = sub.add_parser("adapt", help="pseudo-label an unlabelled folder and re-train (poses never read)")
+    _add_model_args(a)
+    _add_data_args(a, poses=False)
+    a.add_argument("--workdir", required=True)
+    a.add_argument("--epochs", type=int, default=40)
+    a.add_argument("--lr", type=float, default=1e-4)
+    a.add_argument("--decay-epochs", type=int, nargs="*", default=[25])
+    a.add_argument("--steps-per-epoch", type=int, default=None)
+    a.add_argument("--tuples-per-batch", type=int, default=8)
+    a.add_argument("--k", type=int, default=50, help="candidates per scan for pseudo-labels")
+    a.add_argument("--alpha-pos", type=float, default=0.95)
+    a.add_argument("--alpha-neg", type=float, default=0.2)
+    a.add_argument("--pair-chunk", type=int, default=256)
+    a.add_argument("--seed", type=int, default=0)
+    a.set_defaults(fn=cmd_adapt)
+
+    x = sub.add_parser("index", help="stream the folder through a loop-closure index, write g2o edges")
+    _add_model_args(x)
+    _add_data_args(x, poses=False)
+    x.add_argument("--out", required=True, help="g2o edge file")
+    x.add_argument("--time-window", type=float, default=30.0)
+    x.add_argument("--top-k", type=int, default=20)
+    x.add_argument("--beta-threshold", type=float, default=0.95)
+    x.add_argument("--features", choices=("model", "fpfh"), default="model")
+    x.add_argument("--icp", action="store_true", help="refine accepted transforms with ICP")
+    x.add_argument("--sigma-t", type=float, default=0.2, help="metres, translation sigma of the g2o information")
+    x.add_argument("--sigma-r", type=float, default=2.0, help="degrees, rotation sigma of the g2o information")
+    x.add_argument("--save-index", default=None, help="also save the index to this folder")
+    x.set_defaults(fn=cmd_index)
+    return p
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad input)."""
+    from geoadapt_jax.checkpoints import PreprocessingMismatchError
+    from geoadapt_jax.data import DatasetNotFoundError
+    from geoadapt_jax.io import DataFormatError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (PreprocessingMismatchError, DatasetNotFoundError, DataFormatError, FileNotFoundError) as exc:
+        print(f"geoadapt {args.command}: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""The `geoadapt` command line, in-process, on a tiny simulated folder and a tiny random bundle."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from _own_data_scenes import bundle_dir, scene  # noqa: F401  (fixtures)
+from geoadapt_jax import cli
+
+
+def test_describe_reports_layout_and_revisits(scene, capsys):
+    assert cli.main(["describe", str(scene["dir"]), "--poses", str(scene["poses_file"])]) == 0
+    out = capsys.readouterr().out
+    assert "9 scans" in out and "points per scan: min" in out
+    assert "64 beams" in out and "Velodyne HDL-64E" in out  # the simulated HDL-64E
+    # Revisit pairs: the planted scan (t = 100) lies within 3 m of scans 4..6 (brute force).
+    p, t = scene["poses"][:, :3, 3], scene["times"]
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    want = int(sum((d[i, j] <= 3.0) and abs(t[i] - t[j]) > 30 for i in range(9) for j in range(i)))
+    assert want >= 2 and f"revisits: {want} pairs, 1 scans" in out
+    assert "radius 3.0 m" in out and "30.0 s" in out and str(scene["poses_file"]) in out
+
+
+def test_describe_real_kitti_and_sensor_table(real_data, tmp_path, capsys):
+    src = real_data / "kitti" / "sequences" / "00" / "velodyne"
+    for f in ("000000.bin", "000020.bin", "000030.bin"):
+        shutil.copy(src / f, tmp_path / f)
+    assert cli.main(["describe", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "64 beams by ring order" in out and "Velodyne HDL-64E" in out
+    assert "no poses given" in out
+
+
+def test_evaluate_and_embed(scene, bundle_dir, tmp_path, capsys):
+    argv = ["evaluate", "--checkpoint", str(bundle_dir), "--data", str(scene["dir"]), "--poses", str(scene["poses_file"])]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "F1max" in out and "R@1" in out and "1 queries, 1 revisits" in out
+    assert "at least 30.0 s older" in out and "revisit radius 3.0 m" in out and str(scene["poses_file"]) in out
+    assert cli.main(["evaluate", "--checkpoint", str(bundle_dir), "--data", str(scene["dir"])]) == 2
+    npz = tmp_path / "d.npz"
+    assert cli.main(["embed", "--checkpoint", str(bundle_dir), "--data", str(scene["dir"]), "--out", str(npz)]) == 0
+    z = np.load(npz)
+    assert z["descriptors"].shape == (9, 32) and np.isfinite(z["descriptors"]).all()
+    np.testing.assert_allclose(z["timestamps"], scene["times"])
+    assert z["files"][0] == "000000.000.bin"
+
+
+def test_preprocessing_mismatch_stops_before_work(scene, bundle_dir, tmp_path, capsys):
+    out = tmp_path / "never.npz"
+    code = cli.main(["embed", "--checkpoint", str(bundle_dir), "--data", str(scene["dir"]), "--out", str(out),
+                     "--voxel-size", "0.1"])
+    assert code == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert "voxel_size: bundle 0.5" in err and "0.1" in err
+
+
+@pytest.mark.slow
+def test_adapt_without_poses_then_index(scene, bundle_dir, tmp_path, capsys):
+    # The folder the adaptation sees has its pose file removed; a second copy keeps it for evaluation.
+    data = tmp_path / "unlabelled"
+    shutil.copytree(scene["dir"], data)
+    work = tmp_path / "w"
+    argv = ["adapt", "--checkpoint", str(bundle_dir), "--data", str(data), "--workdir", str(work), "--epochs", "1",
+            "--steps-per-epoch", "1", "--tuples-per-batch", "1", "--k", "4", "--alpha-pos", "0.5", "--alpha-neg", "0.49",
+            "--pair-chunk", "8", "--decay-epochs"]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "pseudo-labels:" in out and "no ground truth read" in out and "wrote adapted bundle" in out
+    assert (work / "pseudo_labels.npz").is_file()
+    from geoadapt_jax.checkpoints import load_bundle
+
+    adapted = load_bundle(work / "bundle")
+    assert adapted.meta["meta"]["adapted_from"] == str(bundle_dir)
+    # The adapted bundle is evaluated on the labelled copy, and streamed through the index.
+    assert cli.main(["evaluate", "--checkpoint", str(work / "bundle"), "--data", str(scene["dir"]),
+                     "--poses", str(scene["poses_file"])]) == 0
+    edges = tmp_path / "edges.g2o"
+    assert cli.main(["index", "--checkpoint", str(work / "bundle"), "--data", str(scene["dir"]), "--out", str(edges),
+                     "--top-k", "4", "--beta-threshold", "0.0", "--save-index", str(tmp_path / "idx")]) == 0
+    out = capsys.readouterr().out
+    lines = edges.read_text().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("EDGE_SE3:QUAT 8 ")
+    assert "top-4 by L2 excluding scans within 30.0 s" in out and (tmp_path / "idx" / "index.json").is_file()
+
+
+def test_bad_folder_message(tmp_path, capsys):
+    assert cli.main(["describe", str(tmp_path / "nope")]) == 2
+    assert "nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["frobnicate"])

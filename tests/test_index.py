@@ -1,0 +1,161 @@
+"""The streaming loop-closure index: planted revisit, time window, compilations, persistence, g2o."""
+
+import os
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from _own_data_scenes import REVISIT_OF, bundle_dir, rot_err_deg, scene  # noqa: F401  (fixtures)
+from geoadapt_jax import index as index_lib
+from geoadapt_jax.checkpoints import load_bundle
+from geoadapt_jax.io import read_kitti_bin
+
+
+def _scans(scene):
+    files = sorted(os.listdir(scene["dir"]), key=float_stem)
+    return [read_kitti_bin(scene["dir"] / f) for f in files]
+
+
+def float_stem(name):
+    return float(os.path.splitext(name)[0])
+
+
+@pytest.fixture(scope="module")
+def filled(scene, bundle_dir):
+    """An FPFH index holding the 8 route scans (the revisit is kept back as the query)."""
+    idx = index_lib.LoopClosureIndex(load_bundle(bundle_dir), time_window=30.0, top_k=8, beta_threshold=0.0,
+                                     features="fpfh", icp=True)
+    scans = _scans(scene)
+    for s, t in zip(scans[:8], scene["times"][:8]):
+        idx.add(s, t)
+    return idx, scans
+
+
+def test_planted_revisit_found_with_accurate_transform(filled, scene):
+    """What this proves: with learned-feature-free FPFH correspondences, the GCC's eigenvector
+    weights and ICP, the index returns the planted revisit among its verified candidates and
+    estimates T_query_candidate within 0.3 m and 2 degrees of the ground truth. It does not
+    prove that an untrained GCC separates revisits from other places (its beta is ~0.5)."""
+    idx, scans = filled
+    cands = idx.query(scans[8], timestamp=100.0)
+    assert len(cands) == 8 and sorted(c.id for c in cands) == list(range(8))
+    c = next(c for c in cands if c.id == REVISIT_OF)
+    t_true = np.linalg.inv(scene["poses"][8]) @ scene["poses"][REVISIT_OF]
+    assert np.linalg.norm(c.T_query_candidate[:3, 3] - t_true[:3, 3]) < 0.3
+    assert rot_err_deg(c.T_query_candidate, t_true) < 2.0
+    assert c.num_inliers >= 3 and 0.0 < c.beta < 1.0 and c.sgv > 0
+    # Control: the identity (no registration) is off by the planted 1.8 m and 15 degrees.
+    assert np.linalg.norm(t_true[:3, 3]) > 1.5 and rot_err_deg(np.eye(4), t_true) > 14
+
+
+def test_time_window_and_retrieval_order_match_brute_force(filled):
+    idx, scans = filled
+    # Every stored scan lies within 30 s of t = 5: nothing may be returned.
+    assert idx.query(scans[8], timestamp=5.0) == []
+    desc, _, _, _ = idx.encode(scans[8], 99)
+    ids, l2 = idx._retrieve(desc, 36.5, 8)  # scans at t <= 6 are at least 30.5 s away; 7 is not
+    brute = np.linalg.norm(idx.descriptors - desc[None], axis=1)
+    eligible = np.flatnonzero(np.abs(idx.timestamps - 36.5) >= 30.0)
+    assert set(ids.tolist()) == set(eligible.tolist()) and 7 not in ids
+    np.testing.assert_allclose(l2, np.sort(brute[eligible]), rtol=1e-5)
+    with pytest.raises(ValueError, match="k must lie"):
+        idx.query(scans[8], k=9)
+
+
+def test_bounded_compilations_over_many_cloud_sizes(bundle_dir):
+    from geoadapt_jax.data import preprocess as pre
+    from geoadapt_jax.models import embed
+
+    b = load_bundle(bundle_dir)
+    idx = index_lib.LoopClosureIndex(b, time_window=0.0, top_k=4, beta_threshold=2.0)
+    rng = np.random.default_rng(0)
+    sizes = [300, 4000, 1500, 777, 2500, 3100, 50, 1999]
+    program = pre._program(b.preprocess_cfg)
+    before = None
+    for i, n in enumerate(sizes):
+        pts = rng.uniform(-30, 30, (n, 4)).astype(np.float32)
+        idx.add_and_query(pts, float(i))
+        if i == 1:  # after the first query ran (the index was empty on the very first scan)
+            before = (program._cache_size(), embed._cache_size(), index_lib.verify_candidates._cache_size())
+    after = (program._cache_size(), embed._cache_size(), index_lib.verify_candidates._cache_size())
+    assert after == before, f"recompiled over cloud sizes: {before} -> {after}"
+    assert len(idx) == len(sizes)
+
+
+def test_growable_storage_and_bytes_per_scan(bundle_dir):
+    b = load_bundle(bundle_dir)
+    idx = index_lib.LoopClosureIndex(b, initial_capacity=2)
+    n, c, d = b.model_cfg.num_points, b.model_cfg.local_dim, b.model_cfg.global_dim
+    assert idx.bytes_per_scan == 4 * d + n * (12 + 4 * c + 1) + 8
+    k = 5
+    rows = idx._append(np.arange(k * d, dtype=np.float32).reshape(k, d), np.zeros((k, n, 3), np.float32),
+                       np.zeros((k, n, c), np.float32), np.ones((k, n), bool), np.arange(k))
+    assert rows.tolist() == list(range(k)) and idx._store.capacity == 8
+    np.testing.assert_array_equal(idx.descriptors, np.arange(k * d, dtype=np.float32).reshape(k, d))
+
+
+def test_save_load_round_trip(filled, scene, tmp_path):
+    idx, scans = filled
+    idx._closures.append(index_lib.LoopClosure(8, 5, 100.0, 5.0, np.eye(4), 0.97, 0.3, 40, 1.5))
+    out = idx.save(tmp_path / "idx")
+    idx.save(tmp_path / "idx")  # overwrite in place
+    assert sorted(os.listdir(tmp_path)) == ["idx"], "temporary folders left behind"
+    back = index_lib.LoopClosureIndex.load(out)
+    np.testing.assert_array_equal(back.descriptors, idx.descriptors)
+    np.testing.assert_array_equal(back.timestamps, idx.timestamps)
+    assert back.features == "fpfh" and back.top_k == 8 and back.icp
+    assert back.loop_closures()[0].candidate_id == 5
+    a, b = idx.query(scans[8], timestamp=100.0), back.query(scans[8], timestamp=100.0)
+    assert [c.id for c in a] == [c.id for c in b]
+    np.testing.assert_allclose([c.beta for c in a], [c.beta for c in b], rtol=1e-6)
+    idx._closures.clear()
+    with pytest.raises(FileNotFoundError, match="index.json"):
+        index_lib.LoopClosureIndex.load(tmp_path)
+
+
+def test_add_and_query_records_closures(scene, bundle_dir):
+    idx = index_lib.LoopClosureIndex(load_bundle(bundle_dir), time_window=30.0, top_k=8, beta_threshold=0.0,
+                                     features="fpfh")
+    scans = _scans(scene)
+    for s, t in zip(scans, scene["times"]):
+        new_id, cands = idx.add_and_query(s, t)
+    assert new_id == 8 and len(cands) == 8
+    closures = idx.loop_closures()
+    # Only the revisit has scans older than 30 s; best_only keeps its best candidate.
+    assert len(closures) == 1 and closures[0].query_id == 8
+    assert len(idx.loop_closures(best_only=False)) == 8
+    assert idx.loop_closures(min_beta=1.0) == []
+
+
+def test_write_g2o(tmp_path):
+    rng = np.random.default_rng(0)
+    t = np.eye(4)
+    t[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    t[:3, 3] = [1.0, -2.0, 0.5]
+    c = index_lib.LoopClosure(12, 3, 50.0, 1.0, t, 0.99, 0.4, 30, 0.8)
+    path = tmp_path / "edges.g2o"
+    assert index_lib.write_g2o(path, [c], sigma_t=0.5, sigma_r_deg=1.0) == 1
+    parts = path.read_text().split()
+    assert parts[:3] == ["EDGE_SE3:QUAT", "12", "3"] and len(parts) == 3 + 7 + 21
+    vals = np.array(parts[3:], float)
+    np.testing.assert_allclose(vals[:3], t[:3, 3])
+    np.testing.assert_allclose(Rotation.from_quat(vals[3:7]).as_matrix(), t[:3, :3], atol=1e-7)
+    info = np.zeros((6, 6))
+    info[np.triu_indices(6)] = vals[7:]
+    np.testing.assert_allclose(np.diag(info), [4.0] * 3 + [1 / np.deg2rad(1.0) ** 2] * 3)
+    assert np.count_nonzero(info - np.diag(np.diag(info))) == 0
+
+
+def test_bad_inputs(bundle_dir):
+    b = load_bundle(bundle_dir)
+    idx = index_lib.LoopClosureIndex(b)
+    with pytest.raises(ValueError, match=r"\[n, 3\] or \[n, 4\]"):
+        idx.add(np.zeros((10, 2), np.float32), 0.0)
+    assert idx.query(np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)) == []  # empty index
+    with pytest.raises(ValueError, match="no GCC"):
+        index_lib.LoopClosureIndex(b._replace(gcc_cfg=None, gcc_params=None))
+    with pytest.raises(ValueError, match="features"):
+        index_lib.LoopClosureIndex(b, features="sift")
+    with pytest.raises(TypeError, match="Bundle or a tuple"):
+        index_lib.LoopClosureIndex({"params": 1})
