@@ -23,7 +23,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.source.generate = ml_collections.ConfigDict(dict(world="urban", sensor="hdl64", runs=4, scans_per_run=500, seed=0))
     c.source.holdout_runs = [3]
     c.target = dataset("synthetic", "data/synthetic", "sim-forest (VLP-16)")
-    c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=1))
+    c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=0))
 
     c.model.update(dict(
         num_points=1024, sa_centres=(256, 64), sa_k=(16, 16), sa_radius=(None, None),

@@ -1,0 +1,44 @@
+"""Command line: write a synthetic dataset (or the demo pair) to disk.
+
+  python -m geoadapt_jax.data.synthetic --world forest --sensor vlp16 --runs 4 --scans-per-run 500 \
+      --seed 0 --out DIR
+  python -m geoadapt_jax.data.synthetic --demo --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from geoadapt_jax.data.synthetic.generate import generate_dataset, generate_demo
+from geoadapt_jax.data.synthetic.sensors import SENSORS
+from geoadapt_jax.data.synthetic.worlds import WORLDS
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m geoadapt_jax.data.synthetic", description=__doc__.split("\n")[0])
+    p.add_argument("--out", required=True, help="parent directory; writes OUT/<world>_<sensor>/")
+    p.add_argument("--demo", action="store_true", help="the demo pair: urban hdl64 4x500 + forest vlp16 4x500")
+    p.add_argument("--world", choices=WORLDS)
+    p.add_argument("--sensor", choices=sorted(SENSORS))
+    p.add_argument("--runs", type=int, default=4)
+    p.add_argument("--scans-per-run", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--layout", choices=("kitti", "wild_places"), default=None)
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset made with other parameters")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = p.parse_args(argv)
+    if a.demo:
+        for role, path in generate_demo(a.out, seed=a.seed, progress=not a.quiet).items():
+            print(f"{role}: {path}")
+        return 0
+    if a.world is None or a.sensor is None:
+        p.error("--world and --sensor are required unless --demo is given")
+    path = generate_dataset(a.world, a.sensor, a.runs, a.scans_per_run, a.seed, a.out, layout=a.layout,
+                            overwrite=a.overwrite, progress=not a.quiet)
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
