@@ -139,3 +139,78 @@ def test_fps_jit_nojit_no_recompile():
     assert f._cache_size() == 1
     with pytest.raises(ValueError, match="num_samples must be >= 1"):
         ops.farthest_point_sampling(xyz, mask, 0)
+
+
+# --- The fast paths against the first implementations (kept private as baselines) -------------
+
+from geoadapt_jax.ops import neighbors as _nb  # noqa: E402
+from geoadapt_jax.ops import sampling as _smp  # noqa: E402
+
+
+def _tie_cloud(seed, n):
+    """Points on a coarse integer grid: many exactly tied distances, to pin the tie order."""
+    return np.random.default_rng(seed).integers(-3, 4, size=(n, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("k", [1, 3, 16])
+def test_knn_fast_path_equals_reference_batched(k):
+    rng = np.random.default_rng(20 + k)
+    pts = np.stack([_points(21, 300), _tie_cloud(22, 300), _points(23, 300), _points(24, 300)])
+    q = np.stack([_points(25, 40), _tie_cloud(26, 40), _points(27, 40), _points(28, 40)])
+    mask = rng.random((4, 300)) < 0.7
+    mask[2] = False
+    mask[2, [4, 7]] = True  # fewer valid points than k (for k > 2)
+    mask[3] = False  # none valid
+    fast = jax.vmap(lambda a, b, c: ops.knn(a, b, c, k))(q, pts, mask)
+    ref = jax.vmap(lambda a, b, c: _nb._knn_reference(a, b, c, k))(q, pts, mask)
+    np.testing.assert_array_equal(np.asarray(fast[0]), np.asarray(ref[0]))
+    np.testing.assert_array_equal(np.asarray(fast[2]), np.asarray(ref[2]))
+    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(ref[1]), rtol=1e-6, atol=1e-6)
+    idx, valid = np.asarray(fast[0]), np.asarray(fast[2])
+    assert not valid[3].any() and np.all(idx[3] == 0)
+    for b in range(3):  # a valid slot never points at a padded row
+        assert mask[b][idx[b][valid[b]]].all()
+    # Ties on the grid go to the lower row, as in a stable float64 argsort of the valid points.
+    d = ((q[1][:, None].astype(np.float64) - pts[1][None]) ** 2).sum(-1)
+    d[:, ~mask[1]] = np.inf
+    np.testing.assert_array_equal(idx[1], np.argsort(d, axis=1, kind="stable")[:, :k])
+
+
+def test_knn_uses_xla_topk_kernel_not_a_sort():
+    # Regression guard: slicing top_k's outputs (the column-0 fix-up) once made XLA fall back to
+    # sorting every [N] row, ~25x slower; the compiled program must call the TopK kernel.
+    f = jax.jit(jax.vmap(lambda a, b, c: ops.knn(a, b, c, 16)))
+    hlo = f.lower(np.zeros((2, 64, 3), np.float32), np.zeros((2, 256, 3), np.float32), np.ones((2, 256), bool))
+    txt = hlo.compile().as_text()
+    assert 'custom_call_target="TopK"' in txt and " sort(" not in txt
+    # Control: the reference implementation shows the slow pattern, so the check can fail.
+    g = jax.jit(jax.vmap(lambda a, b, c: _nb._knn_reference(a, b, c, 16)))
+    ref_txt = g.lower(np.zeros((2, 64, 3), np.float32), np.zeros((2, 256, 3), np.float32), np.ones((2, 256), bool))
+    assert " sort(" in ref_txt.compile().as_text()
+
+
+def test_fps_fast_path_equals_reference_batched():
+    rng = np.random.default_rng(30)
+    xyz = np.stack([_points(31, 200), _tie_cloud(32, 200), _points(33, 200), _points(34, 200)])
+    mask = rng.random((4, 200)) < 0.8
+    mask[2] = False
+    mask[2, [3, 50, 51]] = True  # fewer valid than samples
+    mask[3] = False  # none valid
+    for s in (1, 2, 40):
+        fast = jax.vmap(lambda a, m: ops.farthest_point_sampling(a, m, s))(xyz, mask)
+        ref = jax.vmap(lambda a, m: _smp._farthest_point_sampling_reference(a, m, s))(xyz, mask)
+        np.testing.assert_array_equal(np.asarray(fast[0]), np.asarray(ref[0]))
+        np.testing.assert_array_equal(np.asarray(fast[1]), np.asarray(ref[1]))
+    idx, valid = (np.asarray(a) for a in fast)
+    np.testing.assert_array_equal(idx[0], _fps_oracle(xyz[0], mask[0], 40))
+    assert mask[1][idx[1]].all() and len(set(idx[1])) == 40  # grid duplicates are distinct picks
+    assert valid[2].sum() == 3 and not valid[3].any() and np.all(idx[3] == 0)
+
+
+def test_knn_distances_differentiable_through_fast_path():
+    # interpolation weights use dist2; a gradient w.r.t. the queries must still flow.
+    pts, q = _points(40, 50), _points(41, 6)
+    g = jax.grad(lambda qq: ops.knn(qq, pts, np.ones(50, bool), 4)[1].sum())(q)
+    idx = np.asarray(ops.knn(q, pts, np.ones(50, bool), 4)[0])
+    want = 2 * (q[:, None] - pts[idx]).sum(1)
+    np.testing.assert_allclose(np.asarray(g), want, rtol=1e-4, atol=1e-4)

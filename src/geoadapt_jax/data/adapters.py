@@ -528,7 +528,7 @@ def _with_test_regions(ds: ScanDataset, regions, train_buffer: float) -> ScanDat
 
 # -------------------------------------------------------------------------------- synthetic
 SYNTHETIC_LAYOUT = """  DIR/meta.json   {"world": "urban"|"forest", "sensor", "test_regions": [[x, y, r], ...], ...}
-  urban:  DIR/sequences/<NN>/{velodyne/%06d.bin, poses.txt, calib.txt, times.txt}   (KITTI layout)
+  urban, campus: DIR/sequences/<NN>/{velodyne/%06d.bin, poses.txt, calib.txt, times.txt}   (KITTI layout)
   forest: DIR/Forest/<NN>/{Clouds_downsampled/<t>.pcd, poses_aligned.csv}           (Wild-Places v2)"""
 SYNTHETIC_SOURCE = "generated on this machine: python -m geoadapt_jax.data.synthetic --world urban|forest ... --out DIR"
 
@@ -553,7 +553,7 @@ def load_synthetic(root) -> ScanDataset:
     name = f"synthetic_{world}_{sensor}"
     regions = meta.get("test_regions") or None
     base_meta = {"preset": "synthetic", "eval_radius": 3.0, "world": world, "sensor": sensor, "seed": meta.get("seed")}
-    if world == "urban":
+    if world in ("urban", "campus"):
         seq_dir = root / "sequences"
         seqs = sorted(p.name for p in seq_dir.iterdir() if p.is_dir()) if seq_dir.is_dir() else []
         if not seqs:
