@@ -57,28 +57,116 @@ def pad_to_multiple(x: np.ndarray, multiple: int, axis: int = 0) -> tuple[np.nda
     return np.pad(x, pad), n
 
 
-def shard_batch(tree: Any, mesh: Mesh) -> Any:
+def _is_key_array(x) -> bool:
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _put_global(x, sharding: NamedSharding):
+    """``x`` (the same full value on every process) as one global array with ``sharding``.
+
+    ``jax.make_array_from_callback`` asks for the slice of each *addressable* device only, so
+    this works whether or not the mesh spans other processes.
+    """
+    if _is_key_array(x):
+        impl = jax.random.key_impl(x)
+        return jax.random.wrap_key_data(_put_global(jax.random.key_data(x), sharding), impl=impl)
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
+def _leading_check(path, x, d: int):
+    if np.ndim(x) == 0 or x.shape[0] % d:
+        name = jax.tree_util.keystr(path) or "<leaf>"
+        raise ValueError(
+            f"shard_batch: leaf {name} has shape {np.shape(x)}; its leading (batch) axis must be a "
+            f"multiple of the {d} devices of the mesh (pad with pad_to_multiple and mask the padded rows)"
+        )
+
+
+def shard_batch(tree: Any, mesh: Mesh, *, process_local: bool = False) -> Any:
     """Places every array leaf with its leading axis split over ``mesh``.
 
-    Leading sizes must be divisible by the mesh size (use :func:`pad_to_multiple`). Non-array
-    leaves pass through. On a single process this is ``jax.device_put``; on several hosts each
-    process passes its *local* rows and the global array is assembled from them.
+    Args:
+      tree: pytree of arrays (numpy or jax); non-array leaves pass through unchanged.
+      mesh: mesh from :func:`make_mesh`.
+      process_local: False (default): every leaf is the *whole* batch, the same on every process
+        (what a deterministic batcher run on each host gives); each device takes its block.
+        True: every leaf holds only this process's rows (its addressable devices' blocks, in
+        device order) and the global array is assembled from all processes' rows.
+
+    Leading sizes must be divisible by the mesh size (use :func:`pad_to_multiple`); anything
+    else is a ValueError naming the leaf. On one process with ``process_local=False`` this is
+    ``jax.device_put`` (the fast path).
     """
     sharding = batch_sharding(mesh)
+    d = mesh.devices.size
+    local_d = sum(1 for dev in mesh.devices.flat if dev.process_index == jax.process_index())
 
-    def put(x):
+    def put(path, x):
         if not isinstance(x, (np.ndarray, jax.Array)):
             return x
-        if jax.process_count() == 1:
-            return jax.device_put(x, sharding)
-        return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+        if process_local:
+            if np.ndim(x) == 0 or x.shape[0] % max(local_d, 1):
+                raise ValueError(f"shard_batch: process-local leaf {jax.tree_util.keystr(path)} has shape "
+                                 f"{np.shape(x)}; leading axis must be a multiple of the {local_d} local devices")
+            return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+        _leading_check(path, x, d)
+        if mesh.is_multi_process:
+            return _put_global(x, sharding)
+        return jax.device_put(x, sharding)
 
-    return jax.tree.map(put, tree)
+    return jax.tree_util.tree_map_with_path(put, tree)
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    """Places every array leaf of ``tree`` on every device of ``mesh``."""
-    return jax.device_put(tree, replicated(mesh))
+    """Places every array leaf of ``tree`` whole on every device of ``mesh``.
+
+    Every process must pass the same values (parameters from the same seed / checkpoint).
+    """
+    sharding = replicated(mesh)
+    if not mesh.is_multi_process:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: _put_global(x, sharding) if isinstance(x, (np.ndarray, jax.Array)) else x, tree)
+
+
+def local_mesh() -> Mesh:
+    """A ``"data"`` mesh over this process's own devices (work that needs no other host)."""
+    return make_mesh(jax.local_devices())
+
+
+def check_divisible(n: int, mesh: Mesh | None, what: str) -> None:
+    """Raises ValueError unless ``n`` (a batch size) splits evenly over ``mesh``'s devices."""
+    if mesh is not None and n % mesh.devices.size:
+        raise ValueError(f"{what} = {n} must be a multiple of the number of devices in the mesh "
+                         f"({mesh.devices.size}) for data-parallel training")
+
+
+def allgather_rows(x: np.ndarray) -> np.ndarray:
+    """Concatenates every process's ``x`` ([n_k, ...], process order) on every process.
+
+    Used for the small per-cloud arrays (global descriptors) each process computes for its own
+    shard. Rows may differ in count between processes (the last shard can be shorter). On one
+    process this returns ``x`` itself.
+    """
+    x = np.asarray(x)
+    if jax.process_count() == 1:
+        return x
+    from jax.experimental import multihost_utils
+
+    counts = np.asarray(multihost_utils.process_allgather(np.int64(x.shape[0]))).reshape(-1)
+    top = int(counts.max())
+    padded = np.zeros((top,) + x.shape[1:], x.dtype)
+    padded[: x.shape[0]] = x
+    every = np.asarray(multihost_utils.process_allgather(padded))  # [P, top, ...]
+    return np.concatenate([every[p, : int(c)] for p, c in enumerate(counts)])
+
+
+def sync(name: str) -> None:
+    """Barrier across processes (no-op on one process): e.g. before process 0 merges parts."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def initialize(config: Any | None = None) -> bool:
@@ -136,3 +224,109 @@ def is_main_process() -> bool:
     """True on the process that merges shards and writes the run's shared outputs."""
     return jax.process_index() == 0
 
+
+
+# ------------------------------------------------------------------ pseudo-labels, per process
+PART_PATTERN = "pseudo_labels.part-{k}-of-{n}.npz"
+
+
+def pseudo_label_part_path(workdir, k: int, n: int) -> str:
+    """Path of part ``k`` (0-based) of ``n``: ``<workdir>/pseudo_labels.part-<k>-of-<n>.npz``."""
+    return os.path.join(os.fspath(workdir), PART_PATTERN.format(k=int(k), n=int(n)))
+
+
+def pseudo_label_shard(global_desc, xyz, local, mask, gcc_params, gcc_cfg, workdir, *, k: int = 50,
+                       alpha_pos: float = 0.95, alpha_neg: float = 0.2, process_index: int | None = None,
+                       process_count: int | None = None, mesh: Mesh | None = None, retrieval_chunk: int = 1024,
+                       pair_chunk: int = 256, progress: bool = False, score_fn=None) -> str:
+    """Pseudo-labels of this process's anchors, written as its part file; returns the path.
+
+    Process ``k`` of ``n`` labels the anchors ``process_shard(S, k, n)``: it retrieves their K
+    candidates among all S clouds, scores those pairs with the GCC on ``mesh`` (use
+    :func:`local_mesh`: no other host is involved) and saves the rows with
+    ``PseudoLabels.save`` to :func:`pseudo_label_part_path`. Process 0 then calls
+    :func:`merge_pseudo_label_parts` (after :func:`sync`).
+
+    Args:
+      global_desc: [S, D] float32, global descriptors of *all* S target clouds (each process
+        embeds its shard and gathers them with :func:`allgather_rows`; they are small).
+      xyz: [S, N, 3] float32 padded clouds (metres), local: [S, N, C] float32 local features,
+        mask: [S, N] bool; indexed by cloud id, and only the rows of this process's anchors and
+        their candidates are read (so an ``np.memmap`` or any array-like that supports integer
+        array indexing works).
+      gcc_params, gcc_cfg: the trained GCC.
+      workdir: folder of the part files.
+      k, alpha_pos, alpha_neg, retrieval_chunk, pair_chunk, progress, score_fn: as
+        ``pseudo_labels.generate_pseudo_labels``.
+      process_index, process_count: default ``jax.process_index()`` / ``jax.process_count()``;
+        given explicitly to simulate several processes in one.
+      mesh: devices that score this process's pairs (None: the default device).
+    """
+    import dataclasses
+
+    from geoadapt_jax import pseudo_labels as pl
+
+    pi = jax.process_index() if process_index is None else int(process_index)
+    pc = jax.process_count() if process_count is None else int(process_count)
+    if not 0 <= pi < pc:
+        raise ValueError(f"pseudo_label_shard: process_index {pi} outside [0, {pc})")
+    desc = np.asarray(global_desc, np.float32)
+    s = desc.shape[0]
+    if xyz.shape[0] != s or local.shape[0] != s or mask.shape[0] != s:
+        raise ValueError(f"pseudo_label_shard: global_desc has {s} clouds but xyz/local/mask have "
+                         f"{xyz.shape[0]}/{local.shape[0]}/{mask.shape[0]} (all must be indexed by cloud id)")
+    rows = process_shard(s, pi, pc)
+    # Retrieval against every cloud is O(S^2 D) and cheap next to GCC scoring; each process keeps
+    # its own rows, which are bit-identical to the rows of a single-process run.
+    idx, _ = pl.retrieve_topk(desc, k=k, chunk=retrieval_chunk, exclude_self=True, mesh=mesh)
+    idx = idx[rows].astype(np.int64)
+    # Only the clouds this process's pairs touch are gathered, in a compact id space.
+    needed = np.unique(np.concatenate([rows, idx.reshape(-1)]))
+    pos = np.searchsorted(needed, np.arange(s))  # valid where needed holds the id
+    beta = pl.score_candidates(gcc_params, gcc_cfg, np.asarray(xyz[needed]), np.asarray(local[needed]),
+                               np.asarray(mask[needed]), pos[idx], chunk=pair_chunk, progress=progress,
+                               score_fn=score_fn, mesh=mesh, anchors=pos[rows])
+    labels = pl.label_pairs(idx, beta, alpha_pos, alpha_neg, ids=np.arange(s, dtype=np.int64))
+    labels = dataclasses.replace(labels, anchors=rows.astype(np.int64))
+    path = pseudo_label_part_path(workdir, pi, pc)
+    labels.save(path)
+    return path
+
+
+def merge_pseudo_label_parts(workdir, n: int, out: str | None = None, *, remove_parts: bool = False):
+    """Merges the ``n`` part files of :func:`pseudo_label_shard` into ``pseudo_labels.npz``.
+
+    Called on process 0 once every part exists. Rows are put in anchor order; the parts must
+    cover the anchors 0..S-1 exactly once and share their thresholds, else ValueError naming the
+    offending file. Returns the merged ``PseudoLabels`` (also written to ``out``, default
+    ``<workdir>/pseudo_labels.npz``, atomically).
+    """
+    from geoadapt_jax import pseudo_labels as pl
+
+    parts = []
+    for k in range(int(n)):
+        path = pseudo_label_part_path(workdir, k, n)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"merge_pseudo_label_parts: part {k} of {n} missing: {path}")
+        parts.append((path, pl.PseudoLabels.load(path)))
+    first_path, first = parts[0]
+    for path, p in parts[1:]:
+        if (p.alpha_pos, p.alpha_neg) != (first.alpha_pos, first.alpha_neg):
+            raise ValueError(f"merge_pseudo_label_parts: {path} has thresholds ({p.alpha_pos}, {p.alpha_neg}), "
+                             f"{first_path} has ({first.alpha_pos}, {first.alpha_neg})")
+        if p.candidates.shape[1:] != first.candidates.shape[1:]:
+            raise ValueError(f"merge_pseudo_label_parts: {path} has K={p.candidates.shape[1:]}, "
+                             f"{first_path} has K={first.candidates.shape[1:]}")
+    cat = {f: np.concatenate([getattr(p, f) for _, p in parts])
+           for f in ("anchors", "candidates", "betas", "positive", "negative", "excluded")}
+    order = np.argsort(cat["anchors"], kind="stable")
+    cat = {f: v[order] for f, v in cat.items()}
+    if not np.array_equal(cat["anchors"], np.arange(cat["anchors"].size)):
+        raise ValueError(f"merge_pseudo_label_parts: the {n} parts in {workdir} do not cover anchors "
+                         f"0..{cat['anchors'].size - 1} exactly once (duplicated or missing rows)")
+    merged = pl.PseudoLabels(**cat, alpha_pos=first.alpha_pos, alpha_neg=first.alpha_neg)
+    merged.save(out or os.path.join(os.fspath(workdir), "pseudo_labels.npz"))
+    if remove_parts:
+        for path, _ in parts:
+            os.unlink(path)
+    return merged

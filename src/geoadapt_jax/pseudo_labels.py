@@ -12,6 +12,11 @@ against poses when they are given (a diagnostic that is reported, never trained 
 
 Retrieval runs jitted on the device in fixed-size chunks of anchors (the last chunk padded), so
 memory is O(chunk x S) and there is one compilation per (chunk, S, D, K).
+
+With ``mesh`` (a ``distributed.make_mesh`` mesh) the same jitted functions run data-parallel:
+retrieval splits each chunk of queries over the devices (database replicated) and GCC scoring
+splits each chunk of pairs (parameters replicated); chunks are rounded up to a multiple of the
+device count. ``mesh=None`` keeps the single-device path exactly as it was.
 """
 
 from __future__ import annotations
@@ -54,7 +59,7 @@ def _topk_chunk(queries, db, db_sq, offset, *, k: int, exclude_self: bool):
     return idx.astype(jnp.int32), jnp.sqrt(jnp.sum(diff * diff, axis=-1))
 
 
-def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = True):
+def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = True, *, mesh=None):
     """The K nearest clouds of every cloud by L2 distance between global descriptors.
 
     Args:
@@ -63,6 +68,8 @@ def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = Tru
       chunk: anchors per jitted block; memory O(chunk x S). The last block is padded to
         ``chunk`` rows so every block reuses one compilation.
       exclude_self: leave each cloud out of its own list.
+      mesh: optional device mesh; each chunk's queries are split over its devices (chunk
+        rounded up to a multiple of the device count), the database is replicated.
 
     Returns:
       idx: [S, K] int32 candidate indices, nearest first (ties: lower index first).
@@ -77,7 +84,15 @@ def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = Tru
         raise ValueError(f"retrieve_topk: k={k} must lie in [1, {limit}] for {s} clouds"
                          f" (exclude_self={exclude_self})")
     chunk = int(min(chunk, s))
-    db = jnp.asarray(desc)
+    if mesh is not None:
+        from geoadapt_jax import distributed
+
+        chunk = -(-chunk // mesh.devices.size) * mesh.devices.size
+        db = distributed.replicate(jnp.asarray(desc), mesh)
+        place = lambda x: distributed.shard_batch(x, mesh)  # noqa: E731
+    else:
+        db = jnp.asarray(desc)
+        place = jnp.asarray
     db_sq = jnp.sum(db * db, axis=1)
     idx_out = np.empty((s, k), np.int32)
     dist_out = np.empty((s, k), np.float32)
@@ -86,7 +101,7 @@ def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = Tru
         block = desc[start:stop]
         if stop - start < chunk:
             block = np.concatenate([block, np.zeros((chunk - (stop - start), desc.shape[1]), np.float32)])
-        idx, dist = _topk_chunk(jnp.asarray(block), db, db_sq, jnp.int32(start), k=k, exclude_self=exclude_self)
+        idx, dist = _topk_chunk(place(block), db, db_sq, jnp.int32(start), k=k, exclude_self=exclude_self)
         idx_out[start:stop] = np.asarray(idx)[: stop - start]
         dist_out[start:stop] = np.asarray(dist)[: stop - start]
     return idx_out, dist_out
@@ -100,7 +115,7 @@ def _jitted_score_pairs():
 
 
 def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 256, *,
-                     progress: bool = True, score_fn=None) -> np.ndarray:
+                     progress: bool = True, score_fn=None, mesh=None, anchors=None) -> np.ndarray:
     """GCC pair likelihood of every (anchor, candidate) pair.
 
     Args:
@@ -109,30 +124,47 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
       xyz: [S, N, 3] float32, padded clouds (metres, sensor frame).
       local: [S, N, C] float32, per-point local features of the frozen encoder.
       mask: [S, N] bool, True for real points.
-      idx: [S, K] int, candidates of each anchor (from ``retrieve_topk``).
+      idx: [A, K] int, candidates of each anchor (from ``retrieve_topk``); rows of xyz.
       chunk: pairs per call of ``gcc.score_pairs`` (fixed; the last call is padded with copies
-        of the first pair so it compiles once).
+        of the first pair so it compiles once). With ``mesh`` rounded up to a multiple of the
+        device count.
       progress: show a tqdm progress bar.
       score_fn: replaces ``gcc.score_pairs`` (same signature), e.g. in tests.
+      mesh: optional device mesh; every chunk of pairs is split over its devices and the GCC
+        parameters are replicated (same jitted function, one compilation per mesh).
+      anchors: optional [A] int, the xyz row of each idx row (default: row i is anchor i, A = S);
+        lets a process score its own anchors against clouds gathered into compact arrays.
 
     Returns:
-      beta: [S, K] float32 in (0, 1).
+      beta: [A, K] float32 in (0, 1).
     """
     from tqdm.auto import tqdm
 
     xyz, local, mask = np.asarray(xyz), np.asarray(local), np.asarray(mask, bool)
     idx = np.asarray(idx, np.int64)
-    s, k = idx.shape
+    a_rows, k = idx.shape
+    s = a_rows if anchors is None else xyz.shape[0]
     if xyz.shape[0] != s or local.shape[:2] != xyz.shape[:2] or mask.shape != xyz.shape[:2]:
         raise ValueError(f"score_candidates: expected xyz [S={s}, N, 3], local [S, N, C], mask [S, N];"
                          f" got {xyz.shape}, {local.shape}, {mask.shape}")
     if idx.size and (idx.min() < 0 or idx.max() >= s):
         raise ValueError(f"score_candidates: candidate index out of range [0, {s}): {idx.min()}..{idx.max()}")
+    rows = np.arange(s) if anchors is None else np.asarray(anchors, np.int64)
+    if rows.shape != (a_rows,) or (rows.size and (rows.min() < 0 or rows.max() >= s)):
+        raise ValueError(f"score_candidates: anchors must be [A={a_rows}] rows in [0, {s}), got shape {rows.shape}")
     fn = _jitted_score_pairs() if score_fn is None else score_fn
-    anchors = np.repeat(np.arange(s), k)
+    anchors = np.repeat(rows, k)
     cands = idx.reshape(-1)
     total = anchors.size
     chunk = int(max(1, min(chunk, total)))
+    if mesh is not None:
+        from geoadapt_jax import distributed
+
+        chunk = -(-chunk // mesh.devices.size) * mesh.devices.size
+        gcc_params = distributed.replicate(gcc_params, mesh)
+        place = lambda x: distributed.shard_batch(x, mesh)  # noqa: E731
+    else:
+        place = jnp.asarray
     beta = np.empty(total, np.float32)
     with tqdm(total=total, desc="GCC pairs", unit="pair", disable=not progress) as bar:
         for start in range(0, total, chunk):
@@ -142,12 +174,12 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
             if pad:
                 a = np.concatenate([a, np.full(pad, a[0])])
                 b = np.concatenate([b, np.full(pad, b[0])])
-            batch_a = {"xyz": jnp.asarray(xyz[a]), "feat": jnp.asarray(local[a]), "mask": jnp.asarray(mask[a])}
-            batch_b = {"xyz": jnp.asarray(xyz[b]), "feat": jnp.asarray(local[b]), "mask": jnp.asarray(mask[b])}
+            batch_a = {"xyz": place(xyz[a]), "feat": place(local[a]), "mask": place(mask[a])}
+            batch_b = {"xyz": place(xyz[b]), "feat": place(local[b]), "mask": place(mask[b])}
             out = np.asarray(fn(gcc_params, batch_a, batch_b, gcc_cfg), np.float32)
             beta[start:stop] = out[: stop - start]
             bar.update(stop - start)
-    return beta.reshape(s, k)
+    return beta.reshape(a_rows, k)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,11 +295,13 @@ def label_pairs(idx, beta, alpha_pos: float = 0.95, alpha_neg: float = 0.2, *, i
 
 def generate_pseudo_labels(global_desc, xyz, local, mask, gcc_params, gcc_cfg, *, k: int = 50,
                            alpha_pos: float = 0.95, alpha_neg: float = 0.2, retrieval_chunk: int = 1024,
-                           pair_chunk: int = 256, progress: bool = True, score_fn=None) -> PseudoLabels:
-    """Retrieval + GCC scoring + thresholds in one call (arrays as in the functions above)."""
-    idx, _ = retrieve_topk(global_desc, k=k, chunk=retrieval_chunk, exclude_self=True)
+                           pair_chunk: int = 256, progress: bool = True, score_fn=None,
+                           mesh=None) -> PseudoLabels:
+    """Retrieval + GCC scoring + thresholds in one call (arrays as in the functions above;
+    ``mesh``: optional device mesh for both, see ``retrieve_topk`` / ``score_candidates``)."""
+    idx, _ = retrieve_topk(global_desc, k=k, chunk=retrieval_chunk, exclude_self=True, mesh=mesh)
     beta = score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk=pair_chunk, progress=progress,
-                            score_fn=score_fn)
+                            score_fn=score_fn, mesh=mesh)
     return label_pairs(idx, beta, alpha_pos, alpha_neg)
 
 

@@ -44,19 +44,23 @@ def local_decoder_frozen(params):
     return {k: jax.tree.map(lambda _: k == LOCAL_DECODER, v) for k, v in params.items()}
 
 
-def run_adapt(config, target_train_view, labels, init_params, workdir: str, name: str = "adapt"):
+def run_adapt(config, target_train_view, labels, init_params, workdir: str, name: str = "adapt", mesh=None):
     """Fine-tune `init_params` on the target with triplet loss on `labels`; returns new params.
 
     target_train_view: data.UnlabeledView (or ScanDataset) of the target's training scans.
     labels: data.PairLabels over the view's indices.
     Checkpoints under workdir/checkpoints/<name> (resumable), metrics in workdir/metrics.jsonl.
+    mesh: optional device mesh for data-parallel steps (see `pretrain.run_epochs`);
+      tuples_per_batch must be a multiple of its device count.
     """
+    from geoadapt_jax import distributed
     from geoadapt_jax.data.batching import TupleBatcher
 
     p = merged(_section(config, "adapt"), ADAPT_DEFAULTS)
     model_cfg = model_config_of(config)
     pre_cfg = preprocess_config_of(config, model_cfg, target_train_view.name)
     aug_cfg = augment_config_of(config)
+    distributed.check_divisible(int(p["tuples_per_batch"]), mesh, "adapt.tuples_per_batch")
     os.makedirs(workdir, exist_ok=True)
     batcher = TupleBatcher(target_train_view, labels, p["tuples_per_batch"], pre_cfg, augment=None, seed=p["seed"])
     steps = len(batcher) if p["steps_per_epoch"] is None else min(int(p["steps_per_epoch"]), len(batcher))
@@ -72,6 +76,6 @@ def run_adapt(config, target_train_view, labels, init_params, workdir: str, name
         name=name, workdir=workdir, state=state, train_step=train_step, batcher=batcher,
         epochs=int(p["epochs"]), steps_per_epoch=steps, clouds_per_step=3 * p["tuples_per_batch"], meta=meta,
         keep=int(p["keep_checkpoints"]), log_every=int(p["log_every"]),
-        to_device=lambda b: {k: b[k] for k in ADAPT_DEVICE_KEYS},
+        to_device=lambda b: {k: b[k] for k in ADAPT_DEVICE_KEYS}, mesh=mesh,
     )
     return state.params

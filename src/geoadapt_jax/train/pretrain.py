@@ -319,15 +319,26 @@ def _write_json(path, obj):
 
 def run_epochs(*, name: str, workdir: str, state: TrainState, train_step, batcher, epochs: int,
                steps_per_epoch: int, clouds_per_step: int, meta: dict, keep: int, log_every: int,
-               to_device: Callable[[dict], dict]) -> TrainState:
+               to_device: Callable[[dict], dict], mesh=None) -> TrainState:
     """Shared resumable epoch loop: restore the newest checkpoint of workdir/checkpoints/<name>,
-    run the remaining epochs (data order = batcher.epoch(e)), save after every epoch."""
+    run the remaining epochs (data order = batcher.epoch(e)), save after every epoch.
+
+    mesh: optional ``distributed.make_mesh`` mesh for data parallelism: the state is replicated
+    on its devices and every array of ``to_device(batch)`` is split on its leading (batch) axis,
+    so the same jitted ``train_step`` runs partitioned by XLA. None: the default device, as is.
+    """
     ckpt = CheckpointManager(os.path.join(workdir, "checkpoints", name), meta=meta, max_to_keep=keep)
     restored = ckpt.restore_latest(state)
     start_epoch = 0
     if restored is not None:
         state, extra = restored
         start_epoch = int(extra.get("epoch", 0))
+    if mesh is not None:
+        from geoadapt_jax import distributed
+
+        state = distributed.replicate(state, mesh)
+        to_host = to_device
+        to_device = lambda b: distributed.shard_batch(to_host(b), mesh)  # noqa: E731
     writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"))
     try:
         for epoch in range(start_epoch, epochs):
@@ -355,14 +366,17 @@ def run_epochs(*, name: str, workdir: str, state: TrainState, train_step, batche
     return state
 
 
-def run_pretrain(config, source_train, source_val, workdir: str):
+def run_pretrain(config, source_train, source_val, workdir: str, mesh=None):
     """Pre-train encoder + both heads on a labelled source; returns the trained params.
 
     source_train, source_val: data.ScanDataset with poses (source_val may be None: no validation).
     workdir: checkpoints under workdir/checkpoints/pretrain, metrics in workdir/metrics.jsonl,
       validation numbers (trained and untrained R@1/R@5/R@1%) in workdir/pretrain_val.json.
     Resumes from the newest checkpoint if one exists.
+    mesh: optional device mesh for data-parallel steps (see `run_epochs`); the 3 * tuples_per_batch
+      clouds and tuples_per_batch pairs of a batch must split evenly over its devices.
     """
+    from geoadapt_jax import distributed
     from geoadapt_jax.data.batching import TupleBatcher
     from geoadapt_jax.data.mining import mine_pairs
 
@@ -370,6 +384,7 @@ def run_pretrain(config, source_train, source_val, workdir: str):
     model_cfg = model_config_of(config)
     pre_cfg = preprocess_config_of(config, model_cfg, source_train.name)
     aug_cfg = augment_config_of(config)
+    distributed.check_divisible(int(p["tuples_per_batch"]), mesh, "pretrain.tuples_per_batch")
     os.makedirs(workdir, exist_ok=True)
     labels = mine_pairs(source_train.positions(), p["pos_radius"], p["neg_radius"])
     corr_cfg = CorrespondenceConfig(p["num_corr"], p["corr_max_dist"], p["corr_icp"], p["corr_icp_dist"],
@@ -407,7 +422,7 @@ def run_pretrain(config, source_train, source_val, workdir: str):
         name="pretrain", workdir=workdir, state=state, train_step=train_step, batcher=batcher,
         epochs=int(p["epochs"]), steps_per_epoch=steps, clouds_per_step=3 * p["tuples_per_batch"], meta=meta,
         keep=int(p["keep_checkpoints"]), log_every=int(p["log_every"]),
-        to_device=lambda b: {k: b[k] for k in DEVICE_KEYS},
+        to_device=lambda b: {k: b[k] for k in DEVICE_KEYS}, mesh=mesh,
     )
     if source_val is not None:
         val["trained"] = validate(state.params, model_cfg, source_val, pre_cfg, p["val_radius"], p["val_max_queries"])
