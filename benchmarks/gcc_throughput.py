@@ -3,6 +3,8 @@
 Measured per N (points per cloud = correspondences per pair) and power-iteration count, with
 50 candidate pairs per query (the paper's K):
   * jax: `score_pairs` (matching + M + leading eigenvector + sort/scale + MLP), jitted, float32.
+  * ref: `gcc.batched._score_pairs_reference`, the plain chunked vmap of the one-pair functions
+    (the former `score_pairs`); same inputs, beta difference reported.
   * torch: an SGV-style batched formulation in PyTorch (CPU): matching by mm + argmin, lengths by
     broadcast norms, power iteration with bmm, same sort/scale/MLP; chunked to ~1 GiB. Skipped
     with a message when torch is absent (optional `bench` extra).
@@ -133,9 +135,18 @@ def main(argv=None):
             f = jax.jit(gcc.score_pairs, static_argnames="config")
             temp = f.lower(params, jba, jbb, config=cfg).compile().memory_analysis().temp_size_in_bytes
             budget = 3.0 if n <= 1024 else 0.0
-            t_jax = timeit(lambda: f(params, jba, jbb, config=cfg).block_until_ready(), 3 if n <= 1024 else 1, budget)
+            reps = 3 if n <= 1024 else 1
+            f_ref = jax.jit(gcc.batched._score_pairs_reference, static_argnames="config")
+            got = np.asarray(f(params, jba, jbb, config=cfg))
+            want = np.asarray(f_ref(params, jba, jbb, config=cfg))
+            # Interleave fast and reference timings so both see the same machine load.
+            t_jax, t_ref = float("inf"), float("inf")
+            for _ in range(2):
+                t_jax = min(t_jax, timeit(lambda: f(params, jba, jbb, config=cfg).block_until_ready(), reps, budget / 2))
+                t_ref = min(t_ref, timeit(lambda: f_ref(params, jba, jbb, config=cfg).block_until_ready(), reps, budget / 2))
             row = {"N": n, "iters": it, "jax_pairs_s": p / t_jax, "xla_temp_mib": temp / 2**20,
-                   "chunk": gcc.auto_chunk_size(p, n, n, cfg)}
+                   "chunk": gcc.auto_chunk_size(p, n, n, cfg), "ref_pairs_s": p / t_ref,
+                   "speedup_vs_ref": t_ref / t_jax, "ref_diff": float(np.abs(got - want).max())}
             if torch is not None and n <= args.torch_max_n:
                 run_t = torch_scorer(torch, params, cfg)
                 ref = run_t(ba, bb)
@@ -158,14 +169,17 @@ def main(argv=None):
     rss = _rss_peak_mib() - rss0
 
     lines = [
-        f"| N | iters | chunk | jax pairs/s | torch pairs/s | jax / torch | eigvec step: jax / eigh | XLA temp MiB | max |beta diff| |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| N | iters | chunk | jax pairs/s | reference pairs/s | jax / reference | torch pairs/s | jax / torch "
+        "| eigvec step: jax / eigh | XLA temp MiB | max abs beta diff vs reference | vs torch |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['N']} | {r['iters']} | {r['chunk']} | {r['jax_pairs_s']:.0f} | "
+            f"| {r['N']} | {r['iters']} | {r['chunk']} | {r['jax_pairs_s']:.0f} | {r['ref_pairs_s']:.0f} | "
+            f"{r['speedup_vs_ref']:.1f}x | "
             f"{r.get('torch_pairs_s', float('nan')):.0f} | {r.get('speedup_vs_torch', float('nan')):.1f}x | "
-            f"{r['eig_speedup_vs_eigh']:.0f}x | {r['xla_temp_mib']:.0f} | {r.get('max_abs_diff', float('nan')):.1e} |"
+            f"{r['eig_speedup_vs_eigh']:.0f}x | {r['xla_temp_mib']:.0f} | {r['ref_diff']:.1e} | "
+            f"{r.get('max_abs_diff', float('nan')):.1e} |"
         )
     table = "\n".join(lines)
     print(table)
@@ -177,6 +191,7 @@ def main(argv=None):
             fh.write(f"Command:\n\n```\n{cmd.strip()}\n```\n\n")
             fh.write(f"{p} candidate pairs per call, N points per cloud = N correspondences, 16-d features; "
                      f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores (shared).\n\n")
+            fh.write(f"Load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other jobs share them).\n\n")
             fh.write(table + "\n\n")
             fh.write(f"Peak RSS growth over the whole run: {rss:.0f} MiB (includes the torch baseline).\n")
     return rows

@@ -5,6 +5,20 @@ chunks one after another with `lax.map`, so at most one chunk's [chunk, N, N] wo
 alive at a time. Pairs are laid out as [chunk, n_chunks] before the loop, so when the pair axis
 is sharded over devices (in blocks, `jax.jit` with `NamedSharding`) every device keeps scoring
 its own pairs: there is no gather and no host callback anywhere.
+
+`score_pairs` takes a fast route on the dense path (`block_size=None`): the same numbers as the
+one-pair functions (within float32 rounding), computed in the orders XLA on CPU runs fastest:
+  * with `selection="first"` and one-directional matching, which rows of a are kept depends only
+    on the masks, so only those `num_corr` rows are matched (not all Na);
+  * the row selection is a cumulative count plus a scatter, not a stable argsort;
+  * M is built without its mask/diagonal selects (its diagonal is exactly 1 already) and the
+    masks act on the power-iteration vector instead, (M o m m^T) v = m o (M (m o v));
+  * the descending sort of the (non-negative) profile sorts its int32 bit patterns, which order
+    like the floats and sort ~5x faster than floats on XLA CPU;
+  * chunks default to about 1 MiB of consistency matrices, so the ten matrix-vector products
+    of a chunk read M from cache instead of from memory.
+`_score_pairs_reference` keeps the direct composition of the one-pair functions; tests check
+the two against each other and the benchmark uses it as its baseline.
 """
 
 from __future__ import annotations
@@ -28,12 +42,30 @@ def pair_bytes(n_a, n_b, config: GCCConfig) -> int:
     return 4 * ((2 if config.mutual else 1) * n_a * n_b + 3 * k * k + 16 * (n_a + n_b + k))
 
 
-def auto_chunk_size(num_pairs, n_a, n_b, config: GCCConfig) -> int:
-    """Pairs per chunk: config.chunk_size, or as many as fit `memory_budget_mb` (>= 1)."""
+# Consistency-matrix bytes per chunk on the fast path: a chunk's M is read num_iters times, so
+# it should stay in the per-core L2 cache (2 MiB on the machines this was tuned on).
+_CACHE_BYTES = 1 << 20
+
+
+def _budget_chunk_size(num_pairs, n_a, n_b, config: GCCConfig) -> int:
+    """Pairs per chunk from config.chunk_size or `memory_budget_mb` alone (the reference path)."""
     if config.chunk_size is not None:
         return max(1, min(int(config.chunk_size), int(num_pairs)))
     budget = int(config.memory_budget_mb) * (1 << 20)
     return max(1, min(int(num_pairs), budget // max(pair_bytes(n_a, n_b, config), 1)))
+
+
+def auto_chunk_size(num_pairs, n_a, n_b, config: GCCConfig) -> int:
+    """Pairs per chunk of `score_pairs`: config.chunk_size, else as many as fit both
+    `memory_budget_mb` and (dense path) about 1 MiB of consistency matrices (>= 1)."""
+    c = _budget_chunk_size(num_pairs, n_a, n_b, config)
+    if config.chunk_size is None and not _blockwise(config):
+        c = max(1, min(c, _CACHE_BYTES // (4 * config.num_corr * config.num_corr)))
+    return c
+
+
+def _blockwise(config: GCCConfig) -> bool:
+    return config.block_size is not None and config.block_size < config.num_corr
 
 
 def chunked_vmap(fn, args, chunk_size):
@@ -42,8 +74,12 @@ def chunked_vmap(fn, args, chunk_size):
     The last chunk is padded with copies of zeros whose results are dropped; `fn` must therefore
     be safe on all-zero inputs (a fully masked pair is). Outputs keep the leading axis P.
     """
-    leaves = jax.tree_util.tree_leaves(args)
-    p = leaves[0].shape[0]
+    return _chunked(jax.vmap(fn), args, chunk_size)
+
+
+def _chunked_vmap_reference(fn, args, chunk_size):
+    """The former `chunked_vmap`: chunks moved to the front by a transpose, then `lax.map`."""
+    p = jax.tree_util.tree_leaves(args)[0].shape[0]
     c = max(1, min(int(chunk_size), p))
     vfn = jax.vmap(fn)
     if c >= p:
@@ -53,17 +89,147 @@ def chunked_vmap(fn, args, chunk_size):
 
     def to_chunks(x):
         x = jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))
-        # [c, n_chunks, ...]: pair c_i * n_chunks + k sits at (c_i, k); a block-sharded pair axis
-        # stays sharded along c, so each loop step works on every device's own pairs.
         return jnp.swapaxes(x.reshape((c, n_chunks) + x.shape[1:]), 0, 1)
 
     def from_chunks(y):
         y = jnp.swapaxes(y, 0, 1)
         return y.reshape((n_chunks * c,) + y.shape[2:])[:p]
 
-    chunks = jax.tree_util.tree_map(to_chunks, args)
-    out = lax.map(lambda xs: vfn(*xs), chunks)
+    out = lax.map(lambda xs: vfn(*xs), jax.tree_util.tree_map(to_chunks, args))
     return jax.tree_util.tree_map(from_chunks, out)
+
+
+def _chunked(batched_fn, args, chunk_size):
+    """`batched_fn(*args)` (leading axis P) computed `chunk_size` rows at a time in a loop."""
+    leaves = jax.tree_util.tree_leaves(args)
+    p = leaves[0].shape[0]
+    c = max(1, min(int(chunk_size), p))
+    if c >= p:
+        return batched_fn(*args)
+    n_chunks = -(-p // c)
+    pad = n_chunks * c - p
+
+    def to_chunks(x):
+        if pad:
+            x = jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))
+        # [c, n_chunks, ...]: pair c_i * n_chunks + k sits at (c_i, k); a block-sharded pair axis
+        # stays sharded along c, so each loop step works on every device's own pairs. A free
+        # reshape: the loop slices column k out of it (moving the chunk axis to the front
+        # instead would transpose every input, which costs as much as the scoring at N=256).
+        return x.reshape((c, n_chunks) + x.shape[1:])
+
+    def from_chunks(y):
+        y = jnp.swapaxes(y, 0, 1)
+        return y.reshape((n_chunks * c,) + y.shape[2:])[:p]
+
+    chunks = jax.tree_util.tree_map(to_chunks, args)
+
+    def step(_, k):
+        xs = jax.tree_util.tree_map(lambda x: lax.dynamic_index_in_dim(x, k, axis=1, keepdims=False), chunks)
+        return None, batched_fn(*xs)
+
+    _, out = lax.scan(step, None, jnp.arange(n_chunks, dtype=jnp.int32))
+    return jax.tree_util.tree_map(from_chunks, out)
+
+
+@jax.custom_jvp
+def _sort_desc_nonneg(e):
+    """Descending sort of a non-negative float32 vector [N] (as `-jnp.sort(-e)`).
+
+    Non-negative IEEE floats order like their int32 bit patterns, and XLA on CPU sorts int32
+    several times faster than float32 (no NaN-aware comparator). The derivative permutes the
+    tangent like the stable float sort does (ties keep their index order).
+    """
+    bits = lax.bitcast_convert_type(e, jnp.int32)
+    return lax.bitcast_convert_type(-jnp.sort(-bits), e.dtype)
+
+
+@_sort_desc_nonneg.defjvp
+def _sort_desc_nonneg_jvp(primals, tangents):
+    (e,), (de,) = primals, tangents
+    bits = lax.bitcast_convert_type(e, jnp.int32)
+    ids = lax.iota(jnp.int32, e.shape[0])
+    _, perm = lax.sort((-bits, ids), num_keys=1, is_stable=True)
+    return e[perm], de[perm]
+
+
+def _first_rows(valid, num_corr):
+    """Rows of the first `num_corr` True entries of valid [N] bool, in order -> ([K] int32, [K] bool).
+
+    Same result as `core.select_correspondences(..., method="first")`'s rows_a and corr_mask:
+    row i goes to slot (number of valid rows before it) when that is < num_corr.
+    """
+    n = valid.shape[0]
+    pos = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    pos = jnp.where(valid, pos, num_corr)  # out of range: dropped by the scatter
+    rows = jnp.zeros((num_corr,), jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    corr_mask = jnp.arange(num_corr, dtype=jnp.int32) < jnp.sum(valid.astype(jnp.int32))
+    return jnp.where(corr_mask, rows, 0), corr_mask
+
+
+def _nearest_in_b(fa_rows, fb, mb):
+    """Feature nearest neighbour in b of each row of fa_rows -> [R] int32 (first among ties).
+
+    fa_rows: [R, C] float32; fb: [M, C] float32 with masked rows already zeroed; mb: [M] bool.
+    Same arithmetic as `core.match_features` (|b|^2 - 2 a.b, masked b at half finfo.max); the
+    -2 is folded into b before the product, which is exact (a power of two).
+    """
+    big = 0.5 * jnp.finfo(fb.dtype).max
+    key_b = jnp.where(mb, jnp.sum(fb * fb, axis=-1), big)
+    j, _ = core._first_argmin(key_b[None, :] + fa_rows @ (-2.0 * fb).T)
+    return j
+
+
+def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+    """`classifier.pair_profile` on the dense path, rearranged for speed (module docstring).
+
+    Arguments and results as `classifier.pair_profile` (mask_a / mask_b are [Na] / [Nb] bool).
+    """
+    k = config.num_corr
+    ma = jnp.asarray(mask_a, bool)
+    mb = jnp.asarray(mask_b, bool)
+    if config.mutual or config.selection != "first":
+        # The kept rows depend on the matches themselves: match every row (reference functions).
+        idx, valid, d2 = core.match_features(feat_a, feat_b, ma, mb, mutual=config.mutual)
+        rows_a, rows_b, corr_mask = core.select_correspondences(idx, valid, k, dist2=d2, method=config.selection)
+    else:
+        # One-directional "first": valid = mask_a & (b has a point), known before matching.
+        rows_a, corr_mask = _first_rows(ma & jnp.any(mb), k)
+        fa = jnp.where(ma[:, None], feat_a, 0.0)[rows_a]
+        fb = jnp.where(mb[:, None], feat_b, 0.0)
+        rows_b = jnp.where(corr_mask, _nearest_in_b(fa, fb, mb), 0)
+    # [3, K] coordinate rows of the kept correspondences (padded points zeroed before gathering).
+    ca = jnp.where(ma[:, None], xyz_a, 0.0).T[:, rows_a]
+    cb = jnp.where(mb[:, None], xyz_b, 0.0).T[:, rows_b]
+    sa = 0.0
+    sb = 0.0
+    for c in range(3):
+        d = ca[c][:, None] - ca[c][None, :]
+        sa = sa + d * d
+        d = cb[c][:, None] - cb[c][None, :]
+        sb = sb + d * d
+    diff = jnp.sqrt(sa + core._SQRT_EPS) - jnp.sqrt(sb + core._SQRT_EPS)
+    # No diagonal select: d_ii = sqrt(eps) on both sides, so m_ii = 1 exactly. No mask select:
+    # the masks are applied to v below. m is exactly symmetric, so v @ m = m @ v.
+    m = jnp.maximum(0.0, 1.0 - diff * diff * (1.0 / (config.d_thr * config.d_thr)))
+    fm = corr_mask.astype(m.dtype)
+
+    def normalise(w):
+        return w / (core._safe_norm(w) + core._POWER_EPS)
+
+    # m @ v as a [K, K] x [K, 1] matrix product: under vmap XLA on CPU runs that batched product
+    # ~1.5-2x faster than the matrix-vector (or vector-matrix) form, and unlike a major-axis
+    # multiply-reduce it has no slow corner at one pair per chunk.
+    e = lax.fori_loop(0, int(config.num_iters), lambda _, v: normalise((m @ v[:, None])[:, 0] * fm), fm)
+    if int(config.num_iters) == 0:
+        e = normalise(e)
+    if config.scale:
+        top = jnp.max(e)
+        e = e / jnp.where(top > 0, top, 1.0)
+        e = jnp.where(corr_mask, jnp.maximum(e, core.PROFILE_FLOOR), 0.0)
+    if config.sort:
+        e = _sort_desc_nonneg(e)
+    return e, corr_mask
 
 
 def _check_batch(name, batch):
@@ -79,6 +245,22 @@ def _check_batch(name, batch):
     return p, n
 
 
+def _profiles(batch_a, batch_b, config: GCCConfig, fast: bool):
+    pa, na = _check_batch("batch_a", batch_a)
+    pb, nb = _check_batch("batch_b", batch_b)
+    if pa != pb:
+        raise ValueError(f"score_pairs: batch_a has {pa} pairs, batch_b {pb}")
+    args = (batch_a["xyz"], batch_a["feat"], batch_a["mask"], batch_b["xyz"], batch_b["feat"], batch_b["mask"])
+    if not fast:
+        def one(xa, fa, ma, xb, fb, mb):
+            return classifier.pair_profile(xa, fa, ma, xb, fb, mb, config)
+
+        return _chunked_vmap_reference(one, args, _budget_chunk_size(pa, na, nb, config))
+    pair_fn = _fast_pair_profile if config.block_size is None else classifier.pair_profile
+    return chunked_vmap(lambda xa, fa, ma, xb, fb, mb: pair_fn(xa, fa, ma, xb, fb, mb, config), args,
+                        auto_chunk_size(pa, na, nb, config))
+
+
 def pair_profiles(batch_a, batch_b, config: GCCConfig):
     """Inlier profiles of P pairs -> ([P, num_corr] float32, [P, num_corr] bool), chunked.
 
@@ -86,17 +268,11 @@ def pair_profiles(batch_a, batch_b, config: GCCConfig):
       batch_a, batch_b: {"xyz": [P, N, 3] float32 metres, "feat": [P, N, C] float32,
         "mask": [P, N] bool}; pair p is (batch_a[p], batch_b[p]). Na and Nb may differ.
       config: GCCConfig (static).
+
+    Equal to `classifier.pair_profile` per pair up to float32 rounding (fast path on the dense
+    route, see the module docstring).
     """
-    pa, na = _check_batch("batch_a", batch_a)
-    pb, nb = _check_batch("batch_b", batch_b)
-    if pa != pb:
-        raise ValueError(f"score_pairs: batch_a has {pa} pairs, batch_b {pb}")
-
-    def one(xa, fa, ma, xb, fb, mb):
-        return classifier.pair_profile(xa, fa, ma, xb, fb, mb, config)
-
-    args = (batch_a["xyz"], batch_a["feat"], batch_a["mask"], batch_b["xyz"], batch_b["feat"], batch_b["mask"])
-    return chunked_vmap(one, args, auto_chunk_size(pa, na, nb, config))
+    return _profiles(batch_a, batch_b, config, fast=True)
 
 
 def score_pairs_logits(params, batch_a, batch_b, config: GCCConfig):
@@ -115,9 +291,15 @@ def score_pairs(params, batch_a, batch_b, config: GCCConfig):
       config: GCCConfig (static under jit). `chunk_size` / `memory_budget_mb` bound how many
         pairs are in flight; `block_size` switches to the matrix-free path for very large N.
 
-    Works under jit (shapes static) and with the pair axis sharded over devices.
+    Works under jit (shapes static), vmap and grad, and with the pair axis sharded over devices.
     """
     return jax.nn.sigmoid(score_pairs_logits(params, batch_a, batch_b, config))
+
+
+def _score_pairs_reference(params, batch_a, batch_b, config: GCCConfig):
+    """`score_pairs` as the plain chunked vmap of `classifier.pair_profile` (tests, benchmark)."""
+    profiles, _ = _profiles(batch_a, batch_b, config, fast=False)
+    return jax.nn.sigmoid(classifier.gcc_logit(params, profiles, config))
 
 
 def sgv_scores(xyz_a, xyz_b, mask=None, d_thr=0.4, num_iters=5, *, chunk_size=None, block_size=None):

@@ -1,0 +1,148 @@
+"""The fast route of `score_pairs` against the plain composition of the one-pair functions."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from geoadapt_jax import gcc
+from geoadapt_jax.gcc import batched, core
+
+
+def _batches(rng, p, na, nb, c=8, poison=False):
+    xa = rng.uniform(-40, 40, size=(p, na, 3))
+    fa = rng.normal(size=(p, na, c))
+    xb = rng.uniform(-40, 40, size=(p, nb, 3))
+    fb = rng.normal(size=(p, nb, c))
+    k = min(na, nb)
+    xb[:, :k] = xa[:, :k] + rng.normal(size=(p, k, 3)) * 0.05
+    fb[:, :k] = fa[:, :k] + 0.1 * rng.normal(size=(p, k, c))
+    xb[::3, k // 2 : k] = rng.uniform(-40, 40, size=xb[::3, k // 2 : k].shape)
+    ma = rng.uniform(size=(p, na)) > 0.15
+    mb = rng.uniform(size=(p, nb)) > 0.15
+    ma[-1] = False  # a fully masked pair
+    if poison:  # padded slots may hold anything
+        xa[~ma] = np.nan
+        fa[~ma] = np.inf
+        xb[~mb] = -np.inf
+        fb[~mb] = np.nan
+    f32 = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731  (host cast: no NaN-checked op)
+    return ({"xyz": f32(xa), "feat": f32(fa), "mask": jnp.asarray(ma)},
+            {"xyz": f32(xb), "feat": f32(fb), "mask": jnp.asarray(mb)})
+
+
+_fast = jax.jit(gcc.score_pairs, static_argnames="config")
+_ref = jax.jit(batched._score_pairs_reference, static_argnames="config")
+
+BASE = gcc.GCCConfig(num_corr=48, d_thr=1.2, num_iters=10)
+
+
+@pytest.mark.parametrize(
+    "cfg, na, nb",
+    [
+        (BASE, 48, 48),
+        (BASE, 80, 64),  # num_corr < Na: only the kept rows are matched
+        (BASE, 32, 40),  # num_corr > Na: empty slots
+        (dataclasses.replace(BASE, chunk_size=3), 48, 48),  # 7 pairs = 3 + 3 + 1 (padded)
+        (dataclasses.replace(BASE, selection="best"), 64, 48),
+        (dataclasses.replace(BASE, mutual=True), 48, 56),
+        (dataclasses.replace(BASE, sort=False, scale=False, num_iters=3), 48, 48),
+        (dataclasses.replace(BASE, num_iters=0), 48, 48),
+    ],
+)
+def test_fast_matches_reference(cfg, na, nb):
+    ba, bb = _batches(np.random.default_rng(na + nb), 7, na, nb)
+    params = gcc.init_gcc(jax.random.key(1), cfg)
+    want = np.asarray(_ref(params, ba, bb, config=cfg))
+    got = np.asarray(_fast(params, ba, bb, config=cfg))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    pf, mf = gcc.pair_profiles(ba, bb, cfg)
+    pr, mr = batched._profiles(ba, bb, cfg, fast=False)
+    np.testing.assert_array_equal(np.asarray(mf), np.asarray(mr))
+    np.testing.assert_allclose(np.asarray(pf), np.asarray(pr), rtol=1e-5, atol=1e-6)
+    if cfg.num_iters > 0:
+        assert np.ptp(np.asarray(pr)[:, : cfg.num_corr // 4]) > 1e-3  # profiles really differ
+
+
+def test_fast_padded_values_have_no_effect():
+    rng_seed = 5
+    clean = _batches(np.random.default_rng(rng_seed), 6, 56, 48)
+    params = gcc.init_gcc(jax.random.key(2), BASE)
+    a = np.asarray(_fast(params, *clean, config=BASE))
+    with jax.debug_nans(False), jax.debug_infs(False):  # the NaN/inf inputs are the point here
+        dirty = _batches(np.random.default_rng(rng_seed), 6, 56, 48, poison=True)
+        b = np.asarray(_fast(params, *dirty, config=BASE))
+    assert np.all(np.isfinite(b))
+    np.testing.assert_array_equal(a, b)
+    # Control: flipping one mask entry does change a beta.
+    ba, bb = clean
+    ma = np.asarray(ba["mask"]).copy()
+    ma[0, np.argmax(ma[0])] = False
+    c = np.asarray(_fast(params, {**ba, "mask": jnp.asarray(ma)}, bb, config=BASE))
+    assert abs(c[0] - a[0]) > 1e-7
+
+
+def test_fast_gradients_match_reference():
+    ba, bb = _batches(np.random.default_rng(7), 4, 40, 40)
+    cfg = dataclasses.replace(BASE, num_corr=40)
+    params = gcc.init_gcc(jax.random.key(3), cfg)
+
+    def loss(fn, xyz_a, p):
+        return jnp.sum(fn(p, {**ba, "xyz": xyz_a}, bb, cfg) ** 2)
+
+    g_fast = jax.jit(jax.grad(lambda x, p: loss(gcc.score_pairs, x, p), argnums=(0, 1)))(ba["xyz"], params)
+    g_ref = jax.jit(jax.grad(lambda x, p: loss(batched._score_pairs_reference, x, p), argnums=(0, 1)))(ba["xyz"], params)
+    gx_f, gx_r = np.asarray(g_fast[0]), np.asarray(g_ref[0])
+    assert np.all(np.isfinite(gx_f)) and np.abs(gx_r).max() > 1e-6
+    np.testing.assert_allclose(gx_f, gx_r, rtol=1e-3, atol=1e-6 * np.abs(gx_r).max())
+    for lf, lr in zip(jax.tree_util.tree_leaves(g_fast[1]), jax.tree_util.tree_leaves(g_ref[1])):
+        np.testing.assert_allclose(np.asarray(lf), np.asarray(lr), rtol=1e-4, atol=1e-6)
+
+
+def test_int_sort_equals_float_sort_with_its_derivative():
+    rng = np.random.default_rng(8)
+    e = rng.uniform(size=64).astype(np.float32)
+    e[[3, 9, 20]] = 0.5  # ties
+    e[40:] = 0.0
+    e = jnp.asarray(e)
+    ref = lambda x: -jnp.sort(-x)  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(batched._sort_desc_nonneg(e)), np.asarray(ref(e)))
+    assert np.all(np.diff(np.asarray(batched._sort_desc_nonneg(e))) <= 0)
+    w = jnp.asarray(rng.normal(size=64).astype(np.float32))
+    g = jax.grad(lambda x: jnp.dot(w, batched._sort_desc_nonneg(x) ** 2))(e)
+    g_ref = jax.grad(lambda x: jnp.dot(w, ref(x) ** 2))(e)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-6)
+
+
+@pytest.mark.parametrize("num_corr", [5, 30, 50])
+def test_first_rows_equal_select_correspondences(num_corr):
+    valid = jnp.asarray(np.random.default_rng(num_corr).uniform(size=30) > 0.4)
+    idx = jnp.arange(30, dtype=jnp.int32)[::-1]
+    rows, mask = batched._first_rows(valid, num_corr)
+    rows_ref, _, mask_ref = core.select_correspondences(idx, valid, num_corr)
+    np.testing.assert_array_equal(np.asarray(rows), np.asarray(rows_ref))
+    np.testing.assert_array_equal(np.asarray(mask), np.asarray(mask_ref))
+
+
+def test_default_chunks_are_cache_sized_and_no_recompile():
+    cfg = gcc.GCCConfig(num_corr=256)
+    assert gcc.auto_chunk_size(50, 256, 256, cfg) == 4  # 4 x 256 KiB of M
+    assert gcc.auto_chunk_size(50, 1024, 1024, dataclasses.replace(cfg, num_corr=1024)) == 1
+    assert gcc.auto_chunk_size(50, 256, 256, dataclasses.replace(cfg, chunk_size=50)) == 50
+    # The matrix-free path keeps the memory-budget chunking.
+    blk = dataclasses.replace(cfg, block_size=64)
+    assert gcc.auto_chunk_size(50, 256, 256, blk) == batched._budget_chunk_size(50, 256, 256, blk) > 4
+    ba, bb = _batches(np.random.default_rng(9), 5, 48, 48)
+    params = gcc.init_gcc(jax.random.key(0), BASE)
+    traces = []
+
+    def counted(p, a, b):
+        traces.append(1)
+        return gcc.score_pairs(p, a, b, BASE)
+
+    f = jax.jit(counted)
+    f(params, ba, bb)
+    f(params, *_batches(np.random.default_rng(10), 5, 48, 48))
+    assert len(traces) == 1
