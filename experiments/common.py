@@ -57,6 +57,6 @@ def base_config() -> ml_collections.ConfigDict:
         radius=3.0, sgv=True, sgv_top_k=20, scancontext=True, scancontext_max_range=80.0,
     ))
     c.distributed = ml_collections.ConfigDict(dict(
-        coordinator_address="", num_processes=1, process_id=0, local_device_ids=(),
+        coordinator_address="", num_processes=1, process_id=0, local_device_ids=(), data_parallel=True,
     ))
     return c

@@ -25,17 +25,23 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.target = dataset("synthetic", "data/synthetic", "sim-forest (VLP-16)")
     c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=0))
 
+    # Yaw-invariant point features (the reverse traversals then look alike without having to
+    # learn rotation invariance) and L2-normalised descriptors with a 0.2 margin.
     c.model.update(dict(
         num_points=1024, sa_centres=(256, 64), sa_k=(16, 16), sa_radius=(None, None),
         sa_mlps=((32, 64), (64, 128)), fp_mlps=((64,), (32,)), global_mlp=(256,),
+        yaw_invariant=True, global_normalize=True,
     ))
+    # Light augmentation: random block removal and translation of the MinkLoc3D recipe are sized
+    # for normalised submaps; on single scans around the sensor a block can erase most points.
+    c.augment = ml_collections.ConfigDict(dict(enabled=True, block_p=0.0, translation=0.0, flip_x=0.0, flip_y=0.0))
     c.preprocess.source = dict(preset="synthetic", num_points=1024)
     c.preprocess.target = dict(preset="synthetic", num_points=1024)
-    c.pretrain.update(dict(epochs=6, decay_epochs=(4,), tuples_per_batch=8, steps_per_epoch=120,
+    c.pretrain.update(dict(epochs=5, decay_epochs=(4,), tuples_per_batch=8, steps_per_epoch=100, margin=0.2,
                            num_corr=256, num_neg=256, corr_max_dist=0.3, corr_icp_dist=0.6, corr_icp_iters=30,
                            val_max_queries=200))
     c.gcc.update(dict(d_thr=1.2, epochs=5, max_anchors=600))
-    c.adapt.update(dict(epochs=4, decay_epochs=(3,), lr=1e-4, steps_per_epoch=80))
+    c.adapt.update(dict(epochs=3, decay_epochs=(2,), lr=1e-4, steps_per_epoch=80, margin=0.2))
     c.pseudo.update(dict(k=50))
 
     if arg == "smoke":

@@ -17,6 +17,8 @@ METHODS = {"scancontext", "source_only", "source_only_sgv", "geoadapt", "geoadap
 def _smoke(tmp_path):
     c = synthetic_urban_to_forest.get_config("smoke")
     c.source.root = c.target.root = str(tmp_path / "data")
+    # The suite runs with 4 simulated devices; the mesh path is covered by test_distributed.py.
+    c.distributed.data_parallel = False
     return c
 
 
@@ -67,7 +69,7 @@ def test_adaptation_stages_only_see_an_unlabelled_view(smoke_run, monkeypatch):
     seen = []
     real = pipeline.pseudo_label_stage
 
-    def spy(config, run, params, model_cfg, gcc_params, gcc_cfg, view, pre_cfg):
+    def spy(config, run, params, model_cfg, gcc_params, gcc_cfg, view, pre_cfg, mesh=None):
         seen.append(view)
         raise SystemExit("stop after checking the view")
 

@@ -186,7 +186,7 @@ class Run:
 
 
 # ----------------------------------------------------------------------------------- stages
-def pretrain_stage(config, run: Run, source_train, source_val):
+def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     from geoadapt_jax.train import run_pretrain
 
     if run.done("pretrain"):
@@ -195,7 +195,8 @@ def pretrain_stage(config, run: Run, source_train, source_val):
     t0 = time.perf_counter()
     # Host copies: the training steps donate their state, so device buffers handed to a later
     # stage could be consumed by it.
-    params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir)))
+    params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir),
+                                       mesh=mesh))
     save_params(run.params_path("pretrain"), params)
     val = {}
     vp = run.workdir / "pretrain_val.json"
@@ -208,7 +209,7 @@ def pretrain_stage(config, run: Run, source_train, source_val):
     return params
 
 
-def gcc_stage(config, run: Run, model_params, model_cfg, source_train):
+def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None):
     from geoadapt_jax.train.gcc_stage import run_gcc_training
 
     if run.done("gcc"):
@@ -216,7 +217,7 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train):
     _say("stage gcc: training the Geometric Consistency Classifier on source pairs (encoder frozen)")
     t0 = time.perf_counter()
     gcc_params = jax_to_numpy(run_gcc_training(stage_config(config, "source"), model_params, model_cfg,
-                                               source_train, str(run.workdir)))
+                                               source_train, str(run.workdir), mesh=mesh))
     save_params(run.params_path("gcc"), gcc_params)
     val = {}
     vp = run.workdir / "gcc_val.json"
@@ -226,11 +227,15 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train):
     return gcc_params
 
 
-def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gcc_cfg, target_view, pre_cfg):
+def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gcc_cfg, target_view, pre_cfg,
+                       mesh=None):
     """Pseudo-labels of an unlabelled target view; returns ``pseudo_labels.PseudoLabels``.
 
     ``target_view`` is a ``data.UnlabeledView``: nothing here can read target poses.
     """
+    import jax
+
+    from geoadapt_jax import distributed
     from geoadapt_jax import pseudo_labels as pl
     from geoadapt_jax.embedding import embed_clouds
 
@@ -242,15 +247,28 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     t0 = time.perf_counter()
     emb = embed_clouds(model_params, model_cfg, target_view, np.arange(len(target_view)), pre_cfg,
                        batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
-    labels = pl.generate_pseudo_labels(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
-                                       k=int(p.k), alpha_pos=float(p.alpha_pos), alpha_neg=float(p.alpha_neg),
-                                       pair_chunk=int(p.pair_chunk), progress=True)
-    labels.save(out)
+    if jax.process_count() > 1:
+        # Each process scores its own anchors and writes a part; process 0 merges them.
+        distributed.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
+                                       str(run.workdir), k=int(p.k), alpha_pos=float(p.alpha_pos),
+                                       alpha_neg=float(p.alpha_neg), mesh=distributed.local_mesh(),
+                                       pair_chunk=int(p.pair_chunk))
+        distributed.sync("pseudo_label_parts")
+        if distributed.is_main_process():
+            distributed.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
+        distributed.sync("pseudo_label_merged")
+        labels = pl.PseudoLabels.load(out)
+    else:
+        labels = pl.generate_pseudo_labels(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params,
+                                           gcc_cfg, k=int(p.k), alpha_pos=float(p.alpha_pos),
+                                           alpha_neg=float(p.alpha_neg), pair_chunk=int(p.pair_chunk),
+                                           progress=True, mesh=mesh)
+        labels.save(out)
     run.mark("pseudo_label", time.perf_counter() - t0)
     return labels
 
 
-def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt"):
+def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None):
     """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view)."""
     from geoadapt_jax.train import run_adapt
 
@@ -259,7 +277,7 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
     _say(f"stage {name}: re-training on {len(target_view)} target clouds, {config.adapt.epochs} epochs")
     t0 = time.perf_counter()
     params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
-                                    str(run.workdir), name=name))
+                                    str(run.workdir), name=name, mesh=mesh))
     save_params(run.params_path(name), params)
     run.mark(name, time.perf_counter() - t0)
     return params
@@ -485,6 +503,10 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     if unknown:
         raise ValueError(f"unknown stages {unknown}; known: {list(ALL_STAGES)}")
     distributed.initialize(config)
+    # Data-parallel over every device there is (GSPMD); a single device runs without a mesh.
+    import jax
+
+    mesh = distributed.make_mesh() if jax.device_count() > 1 and config.distributed.get("data_parallel", True) else None
     run = Run(workdir)
     t_start = time.perf_counter()
     model_cfg, pre, gcc_cfg = _configs(config)
@@ -502,13 +524,14 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
 
     want = set(stages)
     need_pre = want & {"pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate"}
-    params = pretrain_stage(config, run, source_train, source_val) if need_pre else None
+    params = pretrain_stage(config, run, source_train, source_val, mesh) if need_pre else None
     gcc_params = None
     if want & {"gcc", "pseudo_label", "adapt", "evaluate"}:
-        gcc_params = gcc_stage(config, run, params, model_cfg, source_train)
+        gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh)
     labels = None
     if want & {"pseudo_label", "adapt"} or (want & {"evaluate"} and run.done("pseudo_label")):
-        labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"])
+        labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"],
+                                    mesh)
         st = labels_summary(labels)
         _say(f"  pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
              f"{st['excluded_anchors']} anchors excluded")
@@ -525,10 +548,10 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
             notes.append(msg)
             methods["geoadapt"] = params
         else:
-            methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels)
+            methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh)
     if "supervised" in want or ("evaluate" in want and run.done("supervised")):
         gt = mine_pairs(target_train.positions(), 3.0, 20.0)
-        methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised")
+        methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh)
     results = None
     if "evaluate" in want:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,

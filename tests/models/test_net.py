@@ -128,3 +128,28 @@ def test_ball_query_config_and_bad_inputs():
     with pytest.raises(ValueError, match="unknown fields"):
         ModelConfig.from_config({"num_point": 3})
     assert ModelConfig.from_config({"sa_mlps": [[4], [8]], "fp_mlps": [[4], [4]]}).sa_mlps == ((4,), (8,))
+
+
+@pytest.mark.parametrize("projection", [False, True])
+def test_yaw_invariant_model_is_invariant_to_rotation_about_z(projection):
+    """With yaw_invariant=True every output is unchanged by rotating the cloud about the sensor's
+    z axis (float32 rounding only); the default model is not (control)."""
+    base = dataclasses.replace(ModelConfig.tiny(num_points=128), global_projection=projection)
+    rng = np.random.default_rng(3)
+    xyz = (rng.normal(size=(2, 128, 3)) * np.array([15.0, 15.0, 2.0])).astype(np.float32)
+    mask = np.ones((2, 128), bool)
+    mask[1, 100:] = False
+    a = 2.3
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32)
+    for inv, expect_equal in ((True, True), (False, False)):
+        cfg = dataclasses.replace(base, yaw_invariant=inv)
+        p = init_model(jax.random.key(1), cfg)
+        o1 = embed(p, cfg, jnp.asarray(xyz), jnp.asarray(mask))
+        o2 = embed(p, cfg, jnp.asarray(xyz @ rot.T), jnp.asarray(mask))
+        g_diff = float(jnp.max(jnp.abs(o1["global"] - o2["global"])))
+        scale = float(jnp.max(jnp.abs(o1["global"])))
+        if expect_equal:
+            assert g_diff <= 1e-4 * max(scale, 1.0)
+            np.testing.assert_allclose(np.asarray(o1["local"])[mask], np.asarray(o2["local"])[mask], atol=1e-4)
+        else:
+            assert g_diff > 1e-3 * scale

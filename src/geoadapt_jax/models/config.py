@@ -39,6 +39,12 @@ class ModelConfig:
     gem_p_init, gem_eps: GeM pooling's learnable exponent's initial value and clamp floor.
     coord_scale: metres per unit of the coordinates fed to the MLPs (keeps inputs O(1)).
     layer_norm: LayerNorm after each hidden Dense (per point, so padding cannot leak in).
+    yaw_invariant: describe points by (horizontal range, z) and neighbour offsets in each
+      centre's radial/tangential frame, so every output is unchanged by a rotation of the cloud
+      about the sensor's z axis (reverse traversals then look alike without learning rotation
+      invariance from augmentation).
+    global_projection: ReLU point features -> GeM -> a linear layer on the pooled vector
+      (instead of GeM of the MLP's linear output).
     """
 
     num_points: int = 1024
@@ -57,6 +63,8 @@ class ModelConfig:
     gem_eps: float = 1e-6
     coord_scale: float = 10.0
     layer_norm: bool = True
+    yaw_invariant: bool = False
+    global_projection: bool = False
 
     def __post_init__(self):
         for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp"):

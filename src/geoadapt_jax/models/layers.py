@@ -89,11 +89,36 @@ class SharedMLP(nn.Module):
         return x
 
 
+def yaw_invariant_offsets(rel: jax.Array, centres: jax.Array) -> jax.Array:
+    """Neighbour offsets in each centre's radial/tangential frame about the sensor's z axis.
+
+    rel: [..., S, k, 3] offsets of neighbours from their centre; centres: [..., S, 3] (sensor
+    frame, the sensor at the origin). Returns [..., S, k, 3]: (radial, tangential, dz), which a
+    rotation of the whole cloud about z leaves unchanged. A centre on the z axis (no radial
+    direction) falls back to the x axis.
+    """
+    cx, cy = centres[..., 0], centres[..., 1]
+    r = jnp.sqrt(cx * cx + cy * cy)
+    ok = r > 1e-6
+    ux = jnp.where(ok, cx / jnp.where(ok, r, 1.0), 1.0)[..., None]
+    uy = jnp.where(ok, cy / jnp.where(ok, r, 1.0), 0.0)[..., None]
+    dx, dy, dz = rel[..., 0], rel[..., 1], rel[..., 2]
+    return jnp.stack([dx * ux + dy * uy, dy * ux - dx * uy, dz], axis=-1)
+
+
+def yaw_invariant_point_features(xyz: jax.Array) -> jax.Array:
+    """Per-point input features unchanged by rotation about z: (horizontal range, z). [..., 2]."""
+    return jnp.stack([jnp.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2 + 1e-12), xyz[..., 2]], axis=-1)
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: FPS centres, group neighbours, shared MLP, masked max-pool.
 
     Inputs (batched): xyz [B, N, 3], mask [B, N], feat [B, N, C].
     Outputs: centres [B, S, 3], centre mask [B, S], features [B, S, widths[-1]] (0 where masked).
+    With ``yaw_invariant`` the neighbour offsets are expressed in each centre's radial /
+    tangential frame, so (with yaw-invariant input features) the level's features do not change
+    when the cloud is rotated about the sensor's z axis.
     """
 
     num_centres: int
@@ -102,6 +127,7 @@ class SetAbstraction(nn.Module):
     widths: Sequence[int]
     coord_scale: float
     layer_norm: bool = True
+    yaw_invariant: bool = False
 
     @nn.compact
     def __call__(self, xyz, mask, feat):
@@ -111,6 +137,8 @@ class SetAbstraction(nn.Module):
         centres = take(xyz, cidx)
         nidx, nvalid = jax.vmap(functools.partial(group, k=k, radius=self.radius))(xyz, mask, centres)
         rel = (take(xyz, nidx) - centres[:, :, None, :]) / self.coord_scale  # [B, S, k, 3]
+        if self.yaw_invariant:
+            rel = yaw_invariant_offsets(rel, centres)
         h = jnp.concatenate([rel, take(feat, nidx)], axis=-1)
         h = SharedMLP(self.widths, self.layer_norm, name="mlp")(h)
         cmask = cvalid & jnp.any(nvalid, axis=-1)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from geoadapt_jax.models.config import ModelConfig
-from geoadapt_jax.models.layers import GeM, FeaturePropagation, SetAbstraction, SharedMLP
+from geoadapt_jax.models.layers import GeM, FeaturePropagation, SetAbstraction, SharedMLP, yaw_invariant_point_features
 
 ENCODER, GLOBAL_HEAD, LOCAL_DECODER = "encoder", "global_head", "local_decoder"
 
@@ -32,11 +32,12 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, xyz, mask):
         c = self.cfg
-        feat = xyz / c.coord_scale
+        feat = (yaw_invariant_point_features(xyz) if c.yaw_invariant else xyz) / c.coord_scale
         levels = [(xyz, mask, feat)]
         for i in range(len(c.sa_centres)):
             xyz, mask, feat = SetAbstraction(
-                c.sa_centres[i], c.sa_k[i], c.sa_radius[i], c.sa_mlps[i], c.coord_scale, c.layer_norm, name=f"sa_{i}"
+                c.sa_centres[i], c.sa_k[i], c.sa_radius[i], c.sa_mlps[i], c.coord_scale, c.layer_norm,
+                c.yaw_invariant, name=f"sa_{i}"
             )(xyz, mask, feat)
             levels.append((xyz, mask, feat))
         return levels
@@ -50,8 +51,16 @@ class GlobalHead(nn.Module):
     @nn.compact
     def __call__(self, feat, mask):
         c = self.cfg
-        h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=False, name="mlp")(feat)
-        g = GeM(c.gem_p_init, c.gem_eps, name="gem")(h, mask)
+        if c.global_projection:
+            # GeM of non-negative (ReLU) point features, then a linear map of the pooled vector:
+            # the projection can remove the component every cloud shares, which otherwise
+            # dominates GeM's output and lets batch-hard triplet training collapse.
+            h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=True, name="mlp")(feat)
+            g = GeM(c.gem_p_init, c.gem_eps, name="gem")(h, mask)
+            g = nn.Dense(c.global_dim, name="projection")(g)
+        else:
+            h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=False, name="mlp")(feat)
+            g = GeM(c.gem_p_init, c.gem_eps, name="gem")(h, mask)
         return _l2_normalize(g) if c.global_normalize else g
 
 
