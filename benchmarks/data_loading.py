@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--voxel", type=float, default=0.1)
     ap.add_argument("--num-points", type=int, default=4096)
     ap.add_argument("--step-ms", type=float, default=None, help="simulated step; default = measured batch time")
+    ap.add_argument("--backend", default="host", choices=("host", "jax"), help="PreprocessConfig.backend")
     args = ap.parse_args(argv)
 
     from geoadapt_jax import io
@@ -41,7 +42,7 @@ def main(argv=None) -> int:
 
     ds = load_kitti(pathlib.Path(args.real) / "kitti", sequences=["00"])
     labels = mine_pairs(ds.positions(), 3.0, 20.0)
-    cfg = PreprocessConfig.for_dataset("kitti", voxel_size=args.voxel, num_points=args.num_points)
+    cfg = PreprocessConfig.for_dataset("kitti", voxel_size=args.voxel, num_points=args.num_points, backend=args.backend)
     aug = AugmentConfig()
     batcher = TupleBatcher(ds, labels, args.tuples, cfg, aug, seed=0)
     b = 3 * args.tuples

@@ -89,6 +89,15 @@ def main():
         t_b = _time(lambda: jax.block_until_ready(batched(keys, xb, mb)), args.repeats) / 4
         t_o3d4 = _time(lambda: [o3d_one(s) for s in scans], args.repeats) / 4
         rows.append((vs, "jax (scan), vmap 4 scans, per scan", t_b, t_o3d4 / t_b, None, None))
+        # The numpy path the data pipeline uses by default (PreprocessConfig.backend="host").
+        from geoadapt_jax.data.preprocess import voxel_downsample_np
+
+        def host_one(scan=scans[0]):
+            return ops.pad_points(voxel_downsample_np(scan[:, :3], vs), args.capacity)
+
+        t_host = _time(host_one, args.repeats)
+        rows.append((vs, "numpy host (data pipeline default), 1 scan", t_host, t_o3d / t_host,
+                     int(host_one()[1].sum()), None))
         rows.append((vs, "open3d + numpy pad, 1 scan", t_o3d, 1.0, vox_o3d, None))
         del n_o3d
 

@@ -1,0 +1,33 @@
+"""Writes benchmarks/RESULTS.md from the per-topic tables in benchmarks/results/*.md.
+
+Each benchmark script writes (or its author pastes) its table with the command that reproduces
+it into benchmarks/results/<topic>.md; this joins them in a fixed order.
+"""
+
+import pathlib
+
+ORDER = ["voxel_pad", "data_loading", "synthetic", "train_throughput", "gcc_throughput", "pseudo_labels",
+         "distributed", "index_latency", "demo"]
+HEADER = """# Benchmark results
+
+All numbers were measured on the project's 2-core CPU machine (no accelerator) unless a table
+says otherwise. Each table states the command that reproduces it and compares against a
+baseline measured in the same run, because timings on these machines are noisy; many were
+taken while other jobs loaded the same two cores, which each table notes.
+
+Regenerate this file with `python benchmarks/assemble_results.py`.
+"""
+
+
+def main():
+    here = pathlib.Path(__file__).parent
+    parts = {p.stem: p for p in (here / "results").glob("*.md")}
+    names = [n for n in ORDER if n in parts] + sorted(set(parts) - set(ORDER))
+    body = [HEADER]
+    for n in names:
+        body.append(parts[n].read_text().strip() + "\n")
+    (here / "RESULTS.md").write_text("\n".join(body))
+
+
+if __name__ == "__main__":
+    main()
