@@ -123,17 +123,10 @@ def _sample_pairs(labels, anchors, per_anchor, rng):
 
 def _embed_clouds(model_params, model_cfg, dataset, indices, pre_cfg, batch, seed):
     """Preprocess and embed `indices` once -> (xyz [S,N,3], mask [S,N], local [S,N,F]) numpy."""
-    from geoadapt_jax.data.batching import iterate_clouds
-    from geoadapt_jax.models import embed
+    from geoadapt_jax.embedding import embed_clouds
 
-    xs, ms, ls = [], [], []
-    for b in iterate_clouds(dataset, indices, pre_cfg, batch, seed=seed):
-        out = embed(model_params, model_cfg, jnp.asarray(b["xyz"]), jnp.asarray(b["mask"]))
-        keep = np.asarray(b["valid"])
-        xs.append(np.asarray(b["xyz"])[keep])
-        ms.append(np.asarray(b["mask"])[keep])
-        ls.append(np.asarray(out["local"])[keep])
-    return np.concatenate(xs), np.concatenate(ms), np.concatenate(ls)
+    e = embed_clouds(model_params, model_cfg, dataset, indices, pre_cfg, batch_size=batch, seed=seed)
+    return e["xyz"], e["mask"], e["local"]
 
 
 def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):

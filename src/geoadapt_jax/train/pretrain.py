@@ -264,14 +264,10 @@ def embed_dataset(params, model_cfg: ModelConfig, dataset, indices, preprocess_c
                   seed: int = 0) -> np.ndarray:
     """Global descriptors [len(indices), D] float32 of dataset scans (deterministic preprocessing:
     cloud i uses fold_in(key(seed), i), see data.iterate_clouds)."""
-    from geoadapt_jax.data.batching import iterate_clouds
-    from geoadapt_jax.models import embed
+    from geoadapt_jax.embedding import embed_clouds
 
-    out = []
-    for b in iterate_clouds(dataset, indices, preprocess_cfg, batch_size, seed):
-        g = embed(params, model_cfg, b["xyz"], b["mask"], with_local=False)["global"]
-        out.append(np.asarray(g)[np.asarray(b["valid"])])
-    return np.concatenate(out) if out else np.zeros((0, model_cfg.global_dim), np.float32)
+    return embed_clouds(params, model_cfg, dataset, indices, preprocess_cfg, batch_size=batch_size, seed=seed,
+                        with_local=False, keep_clouds=False)["global"]
 
 
 def _val_pairs(dataset):
