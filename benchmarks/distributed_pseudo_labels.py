@@ -25,36 +25,13 @@ import resource
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 K = 50
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+from _memory import PeakRSS as _PeakRSS  # noqa: E402  (benchmarks/ is on sys.path)
 
-
-class _PeakRSS:
-    """Peak resident memory (MiB) while the block runs, sampled every 2 ms by a thread."""
-
-    def __enter__(self):
-        self.base = self.peak = _rss_mb()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
-        return self
-
-    def _poll(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, _rss_mb())
-            time.sleep(0.002)
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, _rss_mb())
 
 
 def child(devices: int, clouds: int, points: int, feat: int, pair_chunk: int, out_path: str) -> None:

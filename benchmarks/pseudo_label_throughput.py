@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import resource
-import threading
 import time
 
 import numpy as np
@@ -28,33 +26,7 @@ import numpy as np
 K = 50
 D = 256
 
-
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-
-
-class _PeakRSS:
-    """Peak resident memory above the level at entry, sampled every 2 ms by a thread (the
-    process-lifetime ru_maxrss would include warm-up and compilation)."""
-
-    def __enter__(self):
-        self.base = self.peak = _rss_mb()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
-        return self
-
-    def _poll(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, _rss_mb())
-            time.sleep(0.002)
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, _rss_mb())
-        self.delta = self.peak - self.base
+from _memory import PeakRSS as _PeakRSS  # noqa: E402  (benchmarks/ is on sys.path)
 
 
 def _descs(s: int) -> np.ndarray:
