@@ -237,30 +237,18 @@ def load_mulran(root, sequences: Sequence[str] = MULRAN_SEQUENCES, max_dt: float
         except ValueError:
             raise _missing("MulRan", scan_dir, "scan names must be integer nanosecond timestamps", MULRAN_LAYOUT, MULRAN_SOURCE) from None
         order = np.argsort(stamps)
-        plan.append((s, d, [scans[i] for i in order], stamps[order]))
+        # Seconds for the association; the pose file sits beside the scans' folder.
+        plan.append((s, [scans[i] for i in order], stamps[order] * 1e-9, d / "global_pose.csv"))
 
     io = _io()
-    paths, ts, seq, poses, dropped = [], [], [], [], 0
-    for k, (s, d, scans, stamps) in enumerate(plan):
+
+    def read_poses(path):
         # to_lidar: T_world_lidar = T_world_base @ T_base_lidar (io.MULRAN_T_BASE_LIDAR).
-        pose_ns, pose = io.read_mulran_poses(d / "global_pose.csv", to_lidar=True)
-        idx, ok = _associate(stamps * 1e-9, np.asarray(pose_ns) * 1e-9, max_dt, f"{d / 'global_pose.csv'} (sequence {s})")
-        dropped += int((~ok).sum())
-        paths += [str(scans[i]) for i in np.flatnonzero(ok)]
-        ts.append(stamps[ok] * 1e-9)
-        seq.append(np.full(int(ok.sum()), k, np.int64))
-        poses.append(pose[idx[ok]])
-    return ScanDataset(
-        name=name,
-        paths=paths,
-        timestamps=np.concatenate(ts),
-        sequence=np.concatenate(seq),
-        names=tuple(sequences),
-        reader=io.read_mulran_bin,
-        splits={"train": np.arange(len(paths))},
-        poses=np.concatenate(poses),
-        meta={"preset": "mulran", "eval_radius": 3.0, "time_window": 90.0, "dropped_without_pose": dropped},
-    )
+        pose_ns, pose = io.read_mulran_poses(path, to_lidar=True)
+        return np.asarray(pose_ns) * 1e-9, pose
+
+    return _timestamped_runs("MulRan", plan, read_poses, max_dt, name, io.read_mulran_bin,
+                             {"preset": "mulran", "eval_radius": 3.0, "time_window": 90.0})
 
 
 # ------------------------------------------------------------------------------------- NCLT
