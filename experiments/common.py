@@ -48,7 +48,9 @@ def base_config() -> ml_collections.ConfigDict:
         num_corr=256, d_thr=0.4, num_iters=10, sort=True, scale=True, hidden=(64, 32),
         epochs=5, lr=0.01, schedule="cosine", pairs_per_anchor=2, max_anchors=None, seed=0,
     ))
-    c.pseudo = ml_collections.ConfigDict(dict(k=50, alpha_pos=0.95, alpha_neg=0.2, pair_chunk=256))
+    # negatives: "listed" (the paper: candidates with beta <= alpha_neg) or "unretrieved" (also
+    # every cloud outside an anchor's top-k); see pseudo_labels.PseudoLabels.to_pair_labels.
+    c.pseudo = ml_collections.ConfigDict(dict(k=50, alpha_pos=0.95, alpha_neg=0.2, pair_chunk=256, negatives="listed"))
     c.adapt = ml_collections.ConfigDict(dict(
         epochs=40, lr=1e-4, decay_epochs=(25,), decay_factor=0.1, tuples_per_batch=8, steps_per_epoch=None,
         margin=0.5, seed=0,

@@ -40,9 +40,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.pretrain.update(dict(epochs=5, decay_epochs=(4,), tuples_per_batch=8, steps_per_epoch=100, margin=0.2,
                            num_corr=256, num_neg=256, corr_max_dist=0.3, corr_icp_dist=0.6, corr_icp_iters=30,
                            val_max_queries=200))
-    c.gcc.update(dict(d_thr=1.2, epochs=5, max_anchors=600))
-    c.adapt.update(dict(epochs=3, decay_epochs=(2,), lr=1e-4, steps_per_epoch=80, margin=0.2))
-    c.pseudo.update(dict(k=50))
+    # The GCC reads each pair against its anchor's other candidates (gcc.GCCConfig.context): the
+    # paper's profile-only classifier, calibrated on urban HDL-64E features, finds almost no
+    # forest pair above alpha_pos (docs/gcc.md, "Anchor context"). Its MLP trains in seconds,
+    # so 30 epochs instead of 5.
+    c.gcc.update(dict(d_thr=1.2, epochs=30, max_anchors=1000, context="anchor"))
+    # Three short epochs instead of 40 (the CPU budget), so lr 3e-4 rather than 1e-4; the
+    # supervised bound uses the same schedule.
+    c.adapt.update(dict(epochs=3, decay_epochs=(2,), lr=3e-4, steps_per_epoch=80, margin=0.2))
+    # Clouds the descriptor does not even retrieve among an anchor's top 50 count as its
+    # negatives too (pseudo_labels.PseudoLabels.to_pair_labels).
+    c.pseudo.update(dict(k=50, negatives="unretrieved"))
 
     if arg == "smoke":
         # Minutes-long end-to-end run of every stage on tiny worlds (used by the test suite).

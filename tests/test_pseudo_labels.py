@@ -156,3 +156,23 @@ def test_generate_pseudo_labels_with_stand_in_scores():
     partner = np.arange(s) ^ 1
     assert (lab.candidates[:, 0] == partner).all() and lab.positive[:, 0].all()
     assert not lab.excluded.any() and pl.statistics(lab, centres)["positive_precision"] == 1.0
+
+
+def test_unretrieved_negatives():
+    # 6 clouds; anchor 0 retrieved [1, 2, 3]: 1 positive, 2 undecided, 3 negative; anchor 4
+    # retrieved [5, 0, 1]: no positive, so excluded; others have no row.
+    idx = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2], [5, 0, 1], [0, 1, 2]])
+    beta = np.full((6, 3), 0.5)
+    beta[0] = [0.99, 0.5, 0.1]
+    beta[4] = [0.5, 0.1, 0.1]
+    lab = pl.label_pairs(idx, beta)
+    listed = lab.to_pair_labels(6)
+    assert listed.negatives(0).tolist() == [3]  # the paper: only the scored candidate
+    un = lab.to_pair_labels(6, negatives="unretrieved")
+    assert un.positives(0).tolist() == [1]
+    assert un.negatives(0).tolist() == [3, 4, 5]  # 3 scored negative, 4 and 5 never retrieved
+    assert not un.neg_mask(np.array([0, 2]))[0, 1]  # undecided candidate 2 is not a negative
+    assert un.positives(4).tolist() == [] and 4 not in un.valid_anchors().tolist()
+    assert un.valid_anchors().tolist() == [0]
+    with pytest.raises(ValueError, match="listed' or 'unretrieved"):
+        lab.to_pair_labels(6, negatives="all")

@@ -229,7 +229,8 @@ def adapt_config(bundle, args):
     c.pretrain = ml_collections.ConfigDict()
     c.gcc = ml_collections.ConfigDict()
     c.pseudo = ml_collections.ConfigDict(dict(k=int(args.k), alpha_pos=float(args.alpha_pos), alpha_neg=float(args.alpha_neg),
-                                              pair_chunk=int(args.pair_chunk)))
+                                              pair_chunk=int(args.pair_chunk),
+                                              negatives=str(getattr(args, "negatives", "listed"))))
     adapt = dict(epochs=int(args.epochs), lr=float(args.lr), decay_epochs=tuple(int(e) for e in args.decay_epochs),
                  tuples_per_batch=int(args.tuples_per_batch), seed=int(args.seed))
     if args.steps_per_epoch is not None:
@@ -266,7 +267,8 @@ def cmd_adapt(args) -> int:
              "or check the GCC with `geoadapt index`); the bundle is copied unchanged")
         params = b.params
     else:
-        params = pipeline.adapt_stage(config, run, b.params, view, labels.to_pair_labels(len(view)))
+        pair_labels = labels.to_pair_labels(len(view), negatives=str(config.pseudo.negatives))
+        params = pipeline.adapt_stage(config, run, b.params, view, pair_labels)
     out = save_bundle(os.path.join(args.workdir, "bundle"), b.model_cfg, b.preprocess_cfg, params, b.gcc_cfg, b.gcc_params,
                       meta={"adapted_from": b.path, "target_folder": os.path.abspath(args.data), "epochs": int(args.epochs),
                             "pseudo_labels": st})
@@ -340,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--k", type=int, default=50, help="candidates per scan for pseudo-labels")
     a.add_argument("--alpha-pos", type=float, default=0.95)
     a.add_argument("--alpha-neg", type=float, default=0.2)
+    a.add_argument("--negatives", choices=("listed", "unretrieved"), default="listed",
+                   help="listed: negatives are candidates with beta <= alpha-neg (the paper); unretrieved: also every "
+                        "cloud outside an anchor's top-k candidates")
     a.add_argument("--pair-chunk", type=int, default=256)
     a.add_argument("--seed", type=int, default=0)
     a.set_defaults(fn=cmd_adapt)

@@ -92,19 +92,18 @@ class LoopClosure(NamedTuple):
     l2: float
 
 
-def _verify_one(gcc_params, qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
+def _verify_one(qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
     ca, cb, corr_mask, e, m = correspondences(qx, qf, qm, cx, cf, cm, gcc_cfg)
     profile = gcc_lib.inlier_profile(e, corr_mask, sort=gcc_cfg.sort, scale=gcc_cfg.scale)
-    beta = jax.nn.sigmoid(gcc_lib.gcc_logit(gcc_params, profile, gcc_cfg))
     count = jnp.maximum(jnp.sum(corr_mask), 1).astype(jnp.float32)
     sgv = jnp.dot(e, m @ e) / count
     # x_query = T x_candidate: the candidate is cloud b of the registration.
     t, _, n_in = fit_transform(ca, cb, corr_mask, e, reg_cfg)
-    return beta, sgv, t, n_in
+    return profile, sgv, t, n_in
 
 
 @functools.partial(jax.jit, static_argnames=("gcc_cfg", "reg_cfg"))
-def verify_candidates(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, *, gcc_cfg, reg_cfg):
+def verify_candidates(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid=None, *, gcc_cfg, reg_cfg):
     """GCC verification and registration of one query against K candidates (one compilation
     per K, N, C and configs).
 
@@ -112,13 +111,18 @@ def verify_candidates(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, 
       gcc_params: GCC parameters; gcc_cfg: GCCConfig; reg_cfg: RegistrationConfig (static).
       q_xyz: [N, 3] float32 metres; q_feat: [N, C] float32; q_mask: [N] bool (the query).
       c_xyz: [K, N, 3]; c_feat: [K, N, C]; c_mask: [K, N] (the candidates).
+      c_valid: [K] bool or None: real candidates (padding slots are left out of the anchor
+        context of GCCConfig.context="anchor"; their results are meaningless).
 
     Returns:
       beta [K] float32, sgv [K] float32, T [K, 4, 4] float32 (x_query = T x_candidate),
       num_inliers [K] int32.
     """
-    one = functools.partial(_verify_one, gcc_params, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
-    return jax.vmap(one)(c_xyz, c_feat, c_mask)
+    one = functools.partial(_verify_one, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
+    profile, sgv, t, n_in = jax.vmap(one)(c_xyz, c_feat, c_mask)
+    valid = None if c_valid is None else jnp.asarray(c_valid, bool)[None]
+    beta = jax.nn.sigmoid(gcc_lib.candidate_logits(gcc_params, profile[None], sgv[None], gcc_cfg, valid))[0]
+    return beta, sgv, t, n_in
 
 
 class _Store:
@@ -288,7 +292,7 @@ class LoopClosureIndex:
         rows = np.concatenate([ids, np.full(self.top_k - ids.size, ids[0])]) if ids.size < self.top_k else ids[: self.top_k]
         beta, sgv, t, n_in = verify_candidates(
             self.gcc_params, xyz, feat, mask, s.xyz[rows], s.feat[rows], s.mask[rows],
-            gcc_cfg=self.gcc_cfg, reg_cfg=self.registration,
+            np.arange(rows.size) < ids.size, gcc_cfg=self.gcc_cfg, reg_cfg=self.registration,
         )
         beta, sgv, t, n_in = (np.asarray(x) for x in (beta, sgv, t, n_in))
         out = []

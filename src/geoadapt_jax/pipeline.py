@@ -427,7 +427,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         methods[name]["F1max"] = float(ev.f1_max(c)[0])
     extras["pr_curves"] = curves
     if "source_only" in emb:
-        extras["pairs"] = _example_pairs(emb["source_only"], pos, run_ids, gcc_params, gcc_cfg)
+        extras["pairs"] = _example_pairs(emb["source_only"], pos, run_ids, gcc_params, gcc_cfg, k=int(config.pseudo.k))
     ablation_path = run.workdir / "ablation.json"
     if ablation_path.is_file():
         extras["ablation"] = json.loads(ablation_path.read_text())
@@ -445,8 +445,11 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     return results, paths
 
 
-def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg) -> dict:
+def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg, others=None) -> dict:
     """The GCC's intermediate results for one pair: matched points, inlier probabilities, beta.
+
+    others: with GCCConfig.context="anchor", (xyz [K, N, 3], feat [K, N, C], mask [K, N]) of a's
+    other candidates, the context beta is computed in (required then).
 
     Returns numpy {"corr_a": [K, 3], "corr_b": [K, 3], "eigenvector": [K], "valid": [K], "beta": ()}.
     """
@@ -460,15 +463,24 @@ def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mas
     ra, rb, cm = gcc.select_correspondences(idx, valid, gcc_cfg.num_corr, dist2=d2, method=gcc_cfg.selection)
     ca, cb = xyz_a[ra], xyz_b[rb]
     e = gcc.leading_eigenvector(gcc.consistency_matrix(ca, cb, gcc_cfg.d_thr, cm), gcc_cfg.num_iters, cm)
-    beta = gcc.pair_likelihood(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
+    if gcc_cfg.context == "anchor":
+        if others is None:
+            raise ValueError("correspondence_details: GCCConfig.context='anchor' needs the anchor's other candidates")
+        cands = {"xyz": jnp.concatenate([xyz_b[None], jnp.asarray(others[0])]),
+                 "feat": jnp.concatenate([feat_b[None], jnp.asarray(others[1])]),
+                 "mask": jnp.concatenate([mask_b[None], jnp.asarray(others[2])])}
+        anchor = {"xyz": xyz_a[None], "feat": feat_a[None], "mask": mask_a[None]}
+        beta = gcc.score_candidate_sets(gcc_params, anchor, {k: v[None] for k, v in cands.items()}, gcc_cfg)[0, 0]
+    else:
+        beta = gcc.pair_likelihood(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
     e = e / jnp.maximum(jnp.max(e), 1e-12)
     return {"corr_a": np.asarray(ca), "corr_b": np.asarray(cb), "eigenvector": np.asarray(e),
             "valid": np.asarray(cm), "beta": float(beta)}
 
 
-def _example_pairs(emb, pos, run_ids, gcc_params, gcc_cfg) -> dict:
+def _example_pairs(emb, pos, run_ids, gcc_params, gcc_cfg, k: int = 50) -> dict:
     """One positive and one negative target pair (across runs) with their correspondences and
-    inlier probabilities, for the report's GCC figure."""
+    inlier probabilities, for the report's GCC figure (k: context size for context="anchor")."""
     rng = np.random.default_rng(0)
     probe = rng.choice(len(pos), size=min(len(pos), 400), replace=False)
     d = np.linalg.norm(pos[probe, None, :2] - pos[None, :, :2], axis=-1)
@@ -480,8 +492,15 @@ def _example_pairs(emb, pos, run_ids, gcc_params, gcc_cfg) -> dict:
             continue
         i, b = cand[len(cand) // 2]
         a = probe[i]
+        others = None
+        if gcc_cfg.context == "anchor":
+            # The pair's context: the anchor's nearest clouds by descriptor, as in pseudo-labelling.
+            d_glob = np.linalg.norm(emb["global"] - emb["global"][a], axis=1)
+            d_glob[[a, b]] = np.inf
+            near = np.argsort(d_glob, kind="stable")[: max(min(k, len(d_glob) - 2) - 1, 0)]
+            others = (emb["xyz"][near], emb["local"][near], emb["mask"][near])
         info = correspondence_details(gcc_params, emb["xyz"][a], emb["local"][a], emb["mask"][a],
-                                      emb["xyz"][b], emb["local"][b], emb["mask"][b], gcc_cfg)
+                                      emb["xyz"][b], emb["local"][b], emb["mask"][b], gcc_cfg, others)
         dist = float(np.linalg.norm(pos[a, :2] - pos[b, :2]))
         out[f"{title} ({dist:.1f} m apart, beta {info['beta']:.2f})"] = {
             "xyz_a": emb["xyz"][a][emb["mask"][a]], "xyz_b": emb["xyz"][b][emb["mask"][b]],
@@ -538,7 +557,7 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     methods = {"source_only": params} if "evaluate" in want else {}
     notes = []
     if want & {"adapt"} or ("evaluate" in want and run.done("adapt")):
-        pair_labels = labels.to_pair_labels(len(target_view))
+        pair_labels = labels.to_pair_labels(len(target_view), negatives=str(config.pseudo.get("negatives", "listed")))
         usable = int(np.sum(~np.asarray(labels.excluded)))
         if usable < int(config.adapt.tuples_per_batch):
             msg = (f"adaptation skipped: only {usable} target anchors have both a pseudo-positive "

@@ -114,6 +114,37 @@ def _jitted_score_pairs():
     return jax.jit(gcc.score_pairs, static_argnums=(3,))
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted_score_candidate_sets():
+    from geoadapt_jax import gcc
+
+    return jax.jit(gcc.score_candidate_sets, static_argnums=(3,))
+
+
+def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, devices):
+    """score_candidates for GCCConfig.context="anchor": whole anchors (all K candidates) per call."""
+    from tqdm.auto import tqdm
+
+    a_rows, k = idx.shape
+    per_call = max(1, chunk // max(k, 1))
+    per_call = -(-per_call // devices) * devices
+    fn = _jitted_score_candidate_sets()
+    beta = np.empty((a_rows, k), np.float32)
+    with tqdm(total=a_rows * k, desc="GCC pairs", unit="pair", disable=not progress) as bar:
+        for start in range(0, a_rows, per_call):
+            stop = min(start + per_call, a_rows)
+            sel = np.arange(start, stop)
+            if stop - start < per_call:
+                sel = np.concatenate([sel, np.full(per_call - (stop - start), start)])
+            an, cd = rows[sel], idx[sel]
+            anchors = {"xyz": place(xyz[an]), "feat": place(local[an]), "mask": place(mask[an])}
+            cands = {"xyz": place(xyz[cd]), "feat": place(local[cd]), "mask": place(mask[cd])}
+            out = np.asarray(fn(gcc_params, anchors, cands, gcc_cfg), np.float32)
+            beta[start:stop] = out[: stop - start]
+            bar.update((stop - start) * k)
+    return beta
+
+
 def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 256, *,
                      progress: bool = True, score_fn=None, mesh=None, anchors=None) -> np.ndarray:
     """GCC pair likelihood of every (anchor, candidate) pair.
@@ -135,6 +166,10 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
       anchors: optional [A] int, the xyz row of each idx row (default: row i is anchor i, A = S);
         lets a process score its own anchors against clouds gathered into compact arrays.
 
+    With ``gcc_cfg.context == "anchor"`` every call scores whole anchors (about chunk / K of
+    them, all K candidates each) through ``gcc.score_candidate_sets``, so each pair is scored
+    relative to its anchor's candidate set; ``score_fn`` is then ignored.
+
     Returns:
       beta: [A, K] float32 in (0, 1).
     """
@@ -152,6 +187,16 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
     rows = np.arange(s) if anchors is None else np.asarray(anchors, np.int64)
     if rows.shape != (a_rows,) or (rows.size and (rows.min() < 0 or rows.max() >= s)):
         raise ValueError(f"score_candidates: anchors must be [A={a_rows}] rows in [0, {s}), got shape {rows.shape}")
+    if getattr(gcc_cfg, "context", "none") == "anchor":
+        if mesh is not None:
+            from geoadapt_jax import distributed
+
+            gcc_params = distributed.replicate(gcc_params, mesh)
+            place, devices = (lambda x: distributed.shard_batch(x, mesh)), mesh.devices.size  # noqa: E731
+        else:
+            place, devices = jnp.asarray, 1
+        return _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
+                                     devices)
     fn = _jitted_score_pairs() if score_fn is None else score_fn
     anchors = np.repeat(rows, k)
     cands = idx.reshape(-1)
@@ -259,14 +304,34 @@ class PseudoLabels:
             negatives[a] = self.candidates[row][self.negative[row]].astype(np.int64)
         return positives, negatives
 
-    def to_pair_labels(self, num: int | None = None):
-        """The labels as ``data.PairLabels`` (``from_explicit``) for the tuple batcher."""
-        try:
-            from geoadapt_jax.data import PairLabels
-        except ImportError:
-            from geoadapt_jax.data.mining import PairLabels
-        positives, negatives = self.to_lists(num)
-        return PairLabels.from_explicit(len(positives), positives, negatives)
+    def to_pair_labels(self, num: int | None = None, negatives: str = "listed"):
+        """The labels as ``data.PairLabels`` for the tuple batcher.
+
+        Args:
+          num: number of clouds in the id space (default: largest id + 1).
+          negatives: "listed" (the paper): an anchor's negatives are its candidates with
+            beta <= alpha_neg, every other cloud is neither. "unretrieved": in addition, every
+            cloud outside the anchor's K candidates is a negative (the descriptor did not even
+            retrieve it), so only the anchor's positives and its undecided candidates are not
+            negatives. Either way only non-excluded anchors have positives.
+        """
+        from geoadapt_jax.data.mining import PairLabels, _csr
+
+        positives, negs = self.to_lists(num)
+        if negatives == "listed":
+            return PairLabels.from_explicit(len(positives), positives, negs)
+        if negatives != "unretrieved":
+            raise ValueError(f"to_pair_labels: negatives must be 'listed' or 'unretrieved', got {negatives!r}")
+        n = len(positives)
+        rows_p = np.concatenate([np.full(len(p), i, np.int64) for i, p in enumerate(positives)] + [np.zeros(0, np.int64)])
+        cols_p = np.concatenate(list(positives) + [np.zeros(0, np.int64)])
+        # Non-negatives: every candidate that is not a listed negative (positives and undecided).
+        keep = ~np.asarray(self.negative, bool)
+        r, c = np.nonzero(keep)
+        rows_o = np.asarray(self.anchors, np.int64)[r]
+        cols_o = np.asarray(self.candidates, np.int64)[r, c]
+        off = rows_o != cols_o
+        return PairLabels(n, _csr(n, rows_p, cols_p), _csr(n, rows_o[off], cols_o[off]), explicit=False)
 
 
 def label_pairs(idx, beta, alpha_pos: float = 0.95, alpha_neg: float = 0.2, *, ids=None) -> PseudoLabels:

@@ -131,8 +131,17 @@ def test_trained_gcc_ranks_real_positives_above_negatives(real_data):
     local = embed(model_params, model_cfg, jnp.asarray(xyz), jnp.asarray(mask))["local"]
     row = {f: k for k, f in enumerate(FRAMES)}
 
+    local = np.asarray(local)
+
     def beta(a, b):
         i, j = row[a], row[b]
+        if gcc_cfg.context == "anchor":
+            # The anchor-context classifier reads a pair against the anchor's candidate set:
+            # here every other listed frame.
+            others = [row[f] for f in FRAMES if f != a]
+            anchor = {"xyz": xyz[i][None], "feat": local[i][None], "mask": mask[i][None]}
+            cands = {"xyz": xyz[others][None], "feat": local[others][None], "mask": mask[others][None]}
+            return float(gcc.score_candidate_sets(gcc_params, anchor, cands, gcc_cfg)[0, others.index(j)])
         return float(gcc.pair_likelihood(gcc_params, xyz[i], local[i], mask[i], xyz[j], local[j], mask[j], gcc_cfg))
 
     pos = [beta(*p) for p in POSITIVES]

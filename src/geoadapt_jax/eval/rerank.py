@@ -27,6 +27,13 @@ __all__ = ["RerankResult", "pair_sgv_scores", "sgv_rerank"]
 def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters, num_corr, block_size):
     from geoadapt_jax import gcc
 
+    if num_corr is not None and block_size is None:
+        # The GCC's fast dense route (only the first num_corr rows of the query are matched);
+        # its score equals gcc.sgv_score on the same correspondences.
+        from geoadapt_jax.gcc.batched import _fast_pair_profile
+
+        cfg = gcc.GCCConfig(num_corr=int(num_corr), d_thr=float(d_thr), num_iters=int(num_iters), sort=False, scale=False)
+        return _fast_pair_profile(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, cfg, with_score=True)[2]
     matched = gcc.match_features(feat_q, feat_c, mask_q, mask_c)
     idx, valid = matched[0], matched[1]
     if num_corr is None:

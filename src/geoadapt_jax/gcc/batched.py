@@ -23,6 +23,8 @@ the two against each other and the benchmark uses it as its baseline.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -180,10 +182,11 @@ def _nearest_in_b(fa_rows, fb, mb):
     return j
 
 
-def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False):
     """`classifier.pair_profile` on the dense path, rearranged for speed (module docstring).
 
-    Arguments and results as `classifier.pair_profile` (mask_a / mask_b are [Na] / [Nb] bool).
+    Arguments and results as `classifier.pair_profile` (mask_a / mask_b are [Na] / [Nb] bool);
+    with_score=True also returns the SGV score v^T M v / N_valid (`pair_profile_and_score`).
     """
     k = config.num_corr
     ma = jnp.asarray(mask_a, bool)
@@ -223,12 +226,16 @@ def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCC
     e = lax.fori_loop(0, int(config.num_iters), lambda _, v: normalise((m @ v[:, None])[:, 0] * fm), fm)
     if int(config.num_iters) == 0:
         e = normalise(e)
+    if with_score:
+        score = jnp.dot(e, (m @ e[:, None])[:, 0] * fm) / jnp.maximum(jnp.sum(fm), 1.0)
     if config.scale:
         top = jnp.max(e)
         e = e / jnp.where(top > 0, top, 1.0)
         e = jnp.where(corr_mask, jnp.maximum(e, core.PROFILE_FLOOR), 0.0)
     if config.sort:
         e = _sort_desc_nonneg(e)
+    if with_score:
+        return e, corr_mask, score
     return e, corr_mask
 
 
@@ -245,18 +252,22 @@ def _check_batch(name, batch):
     return p, n
 
 
-def _profiles(batch_a, batch_b, config: GCCConfig, fast: bool):
+def _profiles(batch_a, batch_b, config: GCCConfig, fast: bool, with_score: bool = False):
     pa, na = _check_batch("batch_a", batch_a)
     pb, nb = _check_batch("batch_b", batch_b)
     if pa != pb:
         raise ValueError(f"score_pairs: batch_a has {pa} pairs, batch_b {pb}")
     args = (batch_a["xyz"], batch_a["feat"], batch_a["mask"], batch_b["xyz"], batch_b["feat"], batch_b["mask"])
+    ref = classifier.pair_profile_and_score if with_score else classifier.pair_profile
     if not fast:
         def one(xa, fa, ma, xb, fb, mb):
-            return classifier.pair_profile(xa, fa, ma, xb, fb, mb, config)
+            return ref(xa, fa, ma, xb, fb, mb, config)
 
         return _chunked_vmap_reference(one, args, _budget_chunk_size(pa, na, nb, config))
-    pair_fn = _fast_pair_profile if config.block_size is None else classifier.pair_profile
+    if config.block_size is None:
+        pair_fn = functools.partial(_fast_pair_profile, with_score=with_score)
+    else:
+        pair_fn = ref
     return chunked_vmap(lambda xa, fa, ma, xb, fb, mb: pair_fn(xa, fa, ma, xb, fb, mb, config), args,
                         auto_chunk_size(pa, na, nb, config))
 
@@ -275,8 +286,48 @@ def pair_profiles(batch_a, batch_b, config: GCCConfig):
     return _profiles(batch_a, batch_b, config, fast=True)
 
 
+def pair_profiles_and_scores(batch_a, batch_b, config: GCCConfig):
+    """`pair_profiles` plus each pair's SGV score -> ([P, num_corr], [P, num_corr] bool, [P]).
+
+    The score v^T M v / N_valid uses the same correspondences and eigenvector as the profile
+    (one extra matrix-vector product per pair).
+    """
+    return _profiles(batch_a, batch_b, config, fast=True, with_score=True)
+
+
+def score_candidate_sets(params, anchors, candidates, config: GCCConfig, valid=None):
+    """Pair likelihoods of A anchors against K candidates each -> beta [A, K] float32.
+
+    Args:
+      params: GCC parameters (`init_gcc`).
+      anchors: {"xyz": [A, N, 3], "feat": [A, N, C], "mask": [A, N]}.
+      candidates: {"xyz": [A, K, N', 3], "feat": [A, K, N', C], "mask": [A, K, N']}.
+      config: GCCConfig (static). With context="anchor" each pair is scored relative to its
+        anchor's other candidates (`classifier.context_features`); with "none" this equals
+        `score_pairs` of the A*K pairs.
+      valid: [A, K] bool or None; invalid candidates (padding) are left out of the context and
+        their betas are meaningless.
+
+    Jit-, vmap- and shard-friendly like `score_pairs` (the A*K pairs run through the same
+    chunked loop).
+    """
+    for k in ("xyz", "feat", "mask"):
+        if k not in anchors or k not in candidates:
+            raise ValueError(f"score_candidate_sets: anchors and candidates need key {k!r}")
+    a, n = anchors["mask"].shape
+    if candidates["mask"].ndim != 3 or candidates["mask"].shape[0] != a:
+        raise ValueError(f"score_candidate_sets: candidates' mask must be [A={a}, K, N], got {candidates['mask'].shape}")
+    kk = candidates["mask"].shape[1]
+    rep = {k: jnp.repeat(jnp.asarray(anchors[k]), kk, axis=0) for k in ("xyz", "feat", "mask")}
+    flat = {k: jnp.reshape(jnp.asarray(candidates[k]), (a * kk,) + candidates[k].shape[2:]) for k in ("xyz", "feat", "mask")}
+    profiles, _, scores = pair_profiles_and_scores(rep, flat, config)
+    logits = classifier.candidate_logits(params, profiles.reshape(a, kk, -1), scores.reshape(a, kk), config, valid)
+    return jax.nn.sigmoid(logits)
+
+
 def score_pairs_logits(params, batch_a, batch_b, config: GCCConfig):
     """Logits of `score_pairs` -> [P] float32."""
+    classifier._require_no_context(config, "score_pairs")
     profiles, _ = pair_profiles(batch_a, batch_b, config)
     return classifier.gcc_logit(params, profiles, config)
 

@@ -17,6 +17,11 @@ import jax.numpy as jnp
 from geoadapt_jax.gcc import core
 
 
+CONTEXTS = ("none", "anchor")
+# log(s + _SCORE_EPS) of SGV scores s in [0, 1]: finite for a pair without any consistency.
+_SCORE_EPS = 1e-4
+
+
 @dataclasses.dataclass(frozen=True)
 class GCCConfig:
     """Hyperparameters of the GCC (hashable: pass as a static argument of jitted functions).
@@ -41,6 +46,13 @@ class GCCConfig:
         in row blocks, never held whole); None = dense [N, N] per pair. Worth it only when one
         [N, N] float32 matrix is large against memory (N of about 8192 and more).
       memory_budget_mb: working-set target of one chunk in `score_pairs` when chunk_size is None.
+      context: "none" (the paper: beta of a pair from its own profile) or "anchor": a pair is
+        read together with the other candidates of its anchor. The MLP then sees
+        [e_hat, e_hat - median_k e_hat_k, log s, log s - median_k log s_k] (width
+        2 num_corr + 2), s the SGV score v^T M v / N of the same correspondences and the
+        medians over the anchor's candidates. A shift of the target's local features lowers
+        every candidate of an anchor alike; the relative halves cancel it. See docs/gcc.md
+        ("Anchor context"). Score with `score_candidate_sets` (a pair alone has no context).
     """
 
     num_corr: int = 256
@@ -54,6 +66,7 @@ class GCCConfig:
     chunk_size: int | None = None
     block_size: int | None = None
     memory_budget_mb: int = 256
+    context: str = "none"
 
     def __post_init__(self):
         if self.num_corr < 1:
@@ -64,6 +77,8 @@ class GCCConfig:
             raise ValueError(f"GCCConfig.num_iters must be >= 0, got {self.num_iters}")
         if self.selection not in ("first", "best"):
             raise ValueError(f"GCCConfig.selection must be 'first' or 'best', got {self.selection!r}")
+        if self.context not in CONTEXTS:
+            raise ValueError(f"GCCConfig.context must be one of {CONTEXTS}, got {self.context!r}")
         if self.chunk_size is not None and self.chunk_size < 1:
             raise ValueError(f"GCCConfig.chunk_size must be >= 1 or None, got {self.chunk_size}")
         if self.block_size is not None and self.block_size < 1:
@@ -85,13 +100,18 @@ def from_config(cd: Mapping[str, Any] | None) -> GCCConfig:
     return GCCConfig(**items)
 
 
+def input_width(config: GCCConfig) -> int:
+    """Width of the MLP's input: num_corr, or 2 num_corr + 2 with context="anchor"."""
+    return 2 * config.num_corr + 2 if config.context == "anchor" else config.num_corr
+
+
 def init_gcc(key, config: GCCConfig):
     """MLP parameters: {"dense_k": {"kernel": [in, out], "bias": [out]}} for k = 0..len(hidden).
 
     Consumes `key` (one split per layer). Kernels use LeCun-normal scaling; the output bias starts
     at 0 so an untrained classifier gives beta near 0.5.
     """
-    widths = (config.num_corr, *config.hidden, 1)
+    widths = (input_width(config), *config.hidden, 1)
     keys = jax.random.split(key, len(widths) - 1)
     params = {}
     for k, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:])):
@@ -105,7 +125,8 @@ def gcc_logit(params, profile, config: GCCConfig):
 
     Args:
       params: from `init_gcc`.
-      profile: [num_corr] float32 (from `inlier_profile`); a leading batch axis also works.
+      profile: [W] float32, W = `input_width(config)`: the profile from `inlier_profile`, or with
+        context="anchor" the output of `context_features`; leading batch axes also work.
       config: GCCConfig (only the layer count is read, from params).
 
     Returns:
@@ -122,18 +143,8 @@ def gcc_logit(params, profile, config: GCCConfig):
     return h[..., 0]
 
 
-def pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
-    """Inlier profile of one pair of clouds (everything before the MLP).
-
-    Args:
-      xyz_a: [Na, 3] float32, metres; feat_a: [Na, C] float32 local features; mask_a: [Na] bool.
-      xyz_b: [Nb, 3] float32, metres; feat_b: [Nb, C] float32; mask_b: [Nb] bool.
-      config: GCCConfig.
-
-    Returns:
-      profile: [num_corr] float32, the classifier's input.
-      corr_mask: [num_corr] bool, filled correspondence slots.
-    """
+def _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+    """(leading eigenvector [K], corr_mask [K], SGV score v^T M v / N_valid) of one pair."""
     idx, valid, d2 = core.match_features(
         feat_a, feat_b, mask_a, mask_b, mutual=config.mutual, block_size=config.block_size
     )
@@ -149,14 +160,43 @@ def pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig
         e = core.leading_eigenvector_blockwise(
             ca, cb, config.d_thr, config.num_iters, corr_mask, block_size=config.block_size
         )
+        me = core.consistency_matvec(ca, cb, e, config.d_thr, corr_mask, block_size=config.block_size)
     else:
         m = core.consistency_matrix(ca, cb, config.d_thr, corr_mask)
         e = core.leading_eigenvector(m, config.num_iters, corr_mask)
-    return core.inlier_profile(e, corr_mask, sort=config.sort, scale=config.scale), corr_mask
+        me = m @ e
+    count = jnp.maximum(jnp.sum(corr_mask), 1).astype(e.dtype)
+    return e, corr_mask, jnp.dot(e, me) / count
+
+
+def pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+    """`pair_profile` plus the SGV score v^T M v / N_valid of the same correspondences.
+
+    Returns (profile [num_corr] float32, corr_mask [num_corr] bool, score () float32).
+    """
+    e, corr_mask, score = _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    return core.inlier_profile(e, corr_mask, sort=config.sort, scale=config.scale), corr_mask, score
+
+
+def pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+    """Inlier profile of one pair of clouds (everything before the MLP).
+
+    Args:
+      xyz_a: [Na, 3] float32, metres; feat_a: [Na, C] float32 local features; mask_a: [Na] bool.
+      xyz_b: [Nb, 3] float32, metres; feat_b: [Nb, C] float32; mask_b: [Nb] bool.
+      config: GCCConfig.
+
+    Returns:
+      profile: [num_corr] float32, the classifier's input.
+      corr_mask: [num_corr] bool, filled correspondence slots.
+    """
+    profile, corr_mask, _ = pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    return profile, corr_mask
 
 
 def pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
     """Logit of `pair_likelihood` (use it with a from-logits BCE loss)."""
+    _require_no_context(config, "pair_logit")
     profile, _ = pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
     return gcc_logit(params, profile, config)
 
@@ -168,3 +208,56 @@ def pair_likelihood(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config
     (0, 1) (float32 rounds it to exactly 1.0 for logits above about 17).
     """
     return jax.nn.sigmoid(pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config))
+
+
+def _masked_median(x, valid):
+    """Median over the last axis of x [..., K] restricted to valid [..., K] (0 when none valid)."""
+    big = jnp.finfo(x.dtype).max
+    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
+    n = jnp.sum(valid, axis=-1)
+    lo = jnp.maximum((n - 1) // 2, 0)
+    hi = jnp.maximum(n // 2, 0)
+    take = lambda i: jnp.take_along_axis(srt, i[..., None], axis=-1)[..., 0]  # noqa: E731
+    return jnp.where(n > 0, 0.5 * (take(lo) + take(hi)), 0.0)
+
+
+def context_features(profiles, scores, valid=None):
+    """The anchor-context input of the MLP (GCCConfig.context = "anchor").
+
+    Args:
+      profiles: [A, K, N] float32, inlier profiles of each anchor's K candidate pairs.
+      scores: [A, K] float32, their SGV scores v^T M v / N (>= 0).
+      valid: [A, K] bool or None; invalid candidates (padding) are left out of the medians.
+
+    Returns:
+      [A, K, 2N + 2] float32: the profiles, the profiles minus the anchor's median profile (per
+      slot), log(score), and log(score) minus the anchor's median log(score).
+    """
+    profiles = jnp.asarray(profiles, jnp.float32)
+    scores = jnp.asarray(scores, jnp.float32)
+    if profiles.ndim != 3 or scores.shape != profiles.shape[:2]:
+        raise ValueError(f"context_features: expected profiles [A, K, N] and scores [A, K], got "
+                         f"{profiles.shape} and {scores.shape}")
+    valid = jnp.ones(scores.shape, bool) if valid is None else jnp.asarray(valid, bool)
+    med_p = _masked_median(jnp.swapaxes(profiles, 1, 2), valid[:, None, :])  # [A, N]
+    ls = jnp.log(jnp.maximum(scores, 0.0) + _SCORE_EPS)
+    med_s = _masked_median(ls, valid)  # [A]
+    return jnp.concatenate([profiles, profiles - med_p[:, None, :], ls[..., None], (ls - med_s[:, None])[..., None]],
+                           axis=-1)
+
+
+def candidate_logits(params, profiles, scores, config: GCCConfig, valid=None):
+    """Logits of every (anchor, candidate) pair from their profiles and SGV scores -> [A, K].
+
+    With context="none" this is `gcc_logit` of each profile (scores unused); with "anchor" the
+    MLP reads `context_features(profiles, scores, valid)`.
+    """
+    if config.context == "anchor":
+        return gcc_logit(params, context_features(profiles, scores, valid), config)
+    return gcc_logit(params, profiles, config)
+
+
+def _require_no_context(config: GCCConfig, name: str):
+    if config.context != "none":
+        raise ValueError(f"{name}: GCCConfig.context={config.context!r} scores a pair relative to its anchor's "
+                         "other candidates; use gcc.score_candidate_sets with the candidate set")

@@ -9,6 +9,12 @@ So the stage
   4. trains only the MLP on those profiles with binary cross-entropy from logits,
 which is exactly equivalent to training end to end and makes the epochs nearly free.
 
+With GCCConfig.context = "anchor" the pairs are instead each anchor's top-K retrieved
+candidates (K = `candidates`, by default the pseudo-labelling K), as the target's candidates
+will be: positive within pos_radius, negative beyond `context_neg_radius` (3 m: a confident
+positive must be a revisit, not merely an overlapping scan), the rest left out; the MLP reads
+`gcc.context_features` of each anchor's candidate set.
+
 Held-out pairs (anchors drawn aside before training) give the validation numbers in
 workdir/gcc_val.json; the MLP state is checkpointed per epoch under workdir/checkpoints/gcc and
 a rerun resumes from the newest checkpoint.
@@ -50,6 +56,8 @@ GCC_TRAIN_DEFAULTS = dict(
     alpha_neg=0.2,
     embed_batch=8,
     profile_chunk=64,
+    candidates=None,  # context="anchor": candidates per anchor (None: config.pseudo.k, else 50)
+    context_neg_radius=3.0,  # context="anchor": retrieved candidates beyond this are negatives
     seed=0,
     keep_checkpoints=2,
 )
@@ -145,6 +153,77 @@ def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):
     return np.concatenate(out) if out else np.zeros((0, gcc_cfg.num_corr), np.float32)
 
 
+def _paired_rows(model_params, model_cfg, ds, labels, train_anchors, val_anchors, gcc_cfg, t, pre_cfg, rng, timings,
+                 t0, name, n_anchors):
+    """The paper's pairs: per anchor balanced positives and random negatives, and their profiles."""
+    train_rows = _sample_pairs(labels, train_anchors, int(t["pairs_per_anchor"]), rng)
+    val_rows = _sample_pairs(labels, val_anchors, int(t["pairs_per_anchor"]), rng)
+    if len(train_rows) == 0:
+        raise ValueError(
+            f"run_gcc_training: no training pairs in {name!r} ({len(ds)} scans, "
+            f"{n_anchors} anchors with a positive within {t['pos_radius']} m and a negative beyond {t['neg_radius']} m)"
+        )
+
+    needed = np.unique(np.concatenate([train_rows[:, :2].ravel(), val_rows[:, :2].ravel()]))
+    xyz, mask, local = _embed_clouds(model_params, model_cfg, ds, needed, pre_cfg, int(t["embed_batch"]), t["seed"])
+    where = {int(i): k for k, i in enumerate(needed)}
+    to_local = lambda rows: np.vectorize(where.__getitem__, otypes=[np.int64])(rows[:, :2])  # noqa: E731
+    timings["embed_s"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    chunk = int(t["profile_chunk"])
+    train_prof = _profiles(xyz, mask, local, to_local(train_rows), gcc_cfg, chunk)
+    val_prof = _profiles(xyz, mask, local, to_local(val_rows), gcc_cfg, chunk) if len(val_rows) else None
+    timings["profiles_s"] = time.perf_counter() - t1
+
+    return train_prof, val_prof, train_rows, val_rows
+
+
+def _profiles_and_scores(xyz, mask, local, pairs, gcc_cfg, chunk):
+    """(profiles [P, K], scores [P]) of rows pairs [P, 2], fixed-size calls."""
+    fn = jax.jit(gcc.pair_profiles_and_scores, static_argnums=(2,))
+    prof, score = [], []
+    for s in range(0, len(pairs), chunk):
+        rows = pairs[s : s + chunk]
+        n = len(rows)
+        rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])
+        a, b = rows[:, 0], rows[:, 1]
+        p, _, sc = fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
+                      {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg)
+        prof.append(np.asarray(p)[:n])
+        score.append(np.asarray(sc)[:n])
+    if not prof:
+        return np.zeros((0, gcc_cfg.num_corr), np.float32), np.zeros((0,), np.float32)
+    return np.concatenate(prof), np.concatenate(score)
+
+
+def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
+    """Anchor-context training rows: (features [A*K, W], labels [A*K], kept [A*K] bool); each
+    anchor's K candidates are its nearest clouds by global descriptor (itself excluded)."""
+    from geoadapt_jax import pseudo_labels as pl
+    from geoadapt_jax.embedding import embed_clouds
+
+    k = int(min(k, len(ds) - 1))
+    if len(anchors) == 0 or k < 1:
+        return np.zeros((0, gcc.input_width(gcc_cfg)), np.float32), np.zeros((0,), np.int64), np.zeros((0,), bool)
+    glob = embed_clouds(model_params, model_cfg, ds, np.arange(len(ds)), pre_cfg, batch_size=int(t["embed_batch"]),
+                        seed=int(t["seed"]), with_local=False, keep_clouds=False)["global"]
+    idx, _ = pl.retrieve_topk(glob, k=k)
+    cand = np.asarray(idx)[anchors]  # [A, K]
+    needed = np.unique(np.concatenate([anchors, cand.ravel()]))
+    xyz, mask, local = _embed_clouds(model_params, model_cfg, ds, needed, pre_cfg, int(t["embed_batch"]), t["seed"])
+    where = np.full(len(ds), -1, np.int64)
+    where[needed] = np.arange(needed.size)
+    pairs = np.stack([np.repeat(where[anchors], k), where[cand.ravel()]], axis=1)
+    prof, score = _profiles_and_scores(xyz, mask, local, pairs, gcc_cfg, int(t["profile_chunk"]))
+    feats = np.asarray(gcc.context_features(prof.reshape(len(anchors), k, -1), score.reshape(len(anchors), k)))
+    pos = np.asarray(ds.positions(), np.float64)
+    dist = np.linalg.norm(pos[np.repeat(anchors, k)] - pos[cand.ravel()], axis=-1)
+    labels = (dist <= float(t["pos_radius"])).astype(np.int64)
+    kept = (dist <= float(t["pos_radius"])) | (dist > float(t["context_neg_radius"]))
+    return feats.reshape(len(anchors) * k, -1), labels, kept
+
+
 def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: str, mesh=None):
     """Train the GCC's MLP on a labelled source with the encoder frozen; returns its params.
 
@@ -176,25 +255,30 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
         anchors = anchors[: int(t["max_anchors"])]
     n_val = int(round(len(anchors) * float(t["val_fraction"])))
     val_anchors, train_anchors = anchors[:n_val], anchors[n_val:]
-    train_rows = _sample_pairs(labels, train_anchors, int(t["pairs_per_anchor"]), rng)
-    val_rows = _sample_pairs(labels, val_anchors, int(t["pairs_per_anchor"]), rng)
-    if len(train_rows) == 0:
-        raise ValueError(
-            f"run_gcc_training: no training pairs in {source_dataset.name!r} ({len(ds)} scans, "
-            f"{len(anchors)} anchors with a positive within {t['pos_radius']} m and a negative beyond {t['neg_radius']} m)"
-        )
-
-    needed = np.unique(np.concatenate([train_rows[:, :2].ravel(), val_rows[:, :2].ravel()]))
-    xyz, mask, local = _embed_clouds(model_params, model_cfg, ds, needed, pre_cfg, int(t["embed_batch"]), t["seed"])
-    where = {int(i): k for k, i in enumerate(needed)}
-    to_local = lambda rows: np.vectorize(where.__getitem__, otypes=[np.int64])(rows[:, :2])  # noqa: E731
-    timings["embed_s"] = time.perf_counter() - t0
-
-    t1 = time.perf_counter()
-    chunk = int(t["profile_chunk"])
-    train_prof = _profiles(xyz, mask, local, to_local(train_rows), gcc_cfg, chunk)
-    val_prof = _profiles(xyz, mask, local, to_local(val_rows), gcc_cfg, chunk) if len(val_rows) else None
-    timings["profiles_s"] = time.perf_counter() - t1
+    if gcc_cfg.context == "anchor":
+        k = t["candidates"]
+        if k is None:
+            pseudo = _section(config, "pseudo")
+            k = int(pseudo.get("k", 50)) if pseudo is not None else 50
+        x, y, keep = _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k)
+        cut = n_val * (x.shape[0] // max(len(anchors), 1))  # rows of the validation anchors come first
+        val_x, val_y, val_keep = x[:cut], y[:cut], keep[:cut]
+        train_x, train_y, train_keep = x[cut:], y[cut:], keep[cut:]
+        train_prof, val_prof = train_x[train_keep], (val_x[val_keep] if val_keep.any() else None)
+        train_rows = np.zeros((int(train_keep.sum()), 3), np.int64)
+        train_rows[:, 2] = train_y[train_keep]
+        val_rows = np.zeros((int(val_keep.sum()), 3), np.int64)
+        val_rows[:, 2] = val_y[val_keep]
+        timings["features_s"] = time.perf_counter() - t0
+        if len(train_rows) == 0 or not train_rows[:, 2].any():
+            raise ValueError(
+                f"run_gcc_training: no positive candidate among the top-{k} of {len(train_anchors)} anchors in "
+                f"{source_dataset.name!r}; check the pre-trained model and pos_radius={t['pos_radius']}"
+            )
+    else:
+        train_prof, val_prof, train_rows, val_rows = _paired_rows(
+            model_params, model_cfg, ds, labels, train_anchors, val_anchors, gcc_cfg, t, pre_cfg, rng, timings, t0,
+            source_dataset.name, len(anchors))
 
     bs = int(t["batch_pairs"])
     steps_per_epoch = -(-len(train_rows) // bs)
