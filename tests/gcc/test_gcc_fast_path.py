@@ -146,3 +146,24 @@ def test_default_chunks_are_cache_sized_and_no_recompile():
     f(params, ba, bb)
     f(params, *_batches(np.random.default_rng(10), 5, 48, 48))
     assert len(traces) == 1
+
+
+def test_fast_matching_breaks_ties_like_match_features():
+    # Duplicated rows of b (exact ties) and masked rows: the fast route's nearest neighbour
+    # must pick the same, lowest, index as match_features' first-index argmin.
+    from geoadapt_jax.gcc import batched
+
+    rng = np.random.default_rng(11)
+    fa = rng.normal(size=(32, 4)).astype(np.float32)
+    fb = rng.normal(size=(20, 4)).astype(np.float32)
+    fb[7] = fb[3]
+    fb[15] = fb[3]
+    fb[12] = fa[5]  # a perfect match ...
+    fb[2] = fa[5]   # ... duplicated at a lower index
+    mb = np.ones(20, bool)
+    mb[2] = False   # masked: never matched, so 12 must win
+    want, _, _ = gcc.match_features(fa, fb, None, mb)
+    fbz = np.where(mb[:, None], fb, 0.0).astype(np.float32)
+    got = jax.jit(batched._nearest_in_b)(fa, fbz, mb)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert int(got[5]) == 12
