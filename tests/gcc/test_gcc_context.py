@@ -178,3 +178,26 @@ def test_context_gcc_trained_on_one_scale_transfers_to_another():
     thr_raw = 0.5 * (src[true].min() + src[~true].max())
     assert np.all((rel_tgt > thr_rel) == true)
     assert not np.any(tgt > thr_raw)  # control: the raw threshold finds no target positive
+
+
+def test_loop_closure_verification_uses_the_candidate_set_as_context():
+    # index.verify_candidates with context="anchor": betas equal score_candidate_sets over the
+    # real candidates, and padding slots (repeats, as the index pads) change nothing.
+    from geoadapt_jax import index as index_lib
+    from geoadapt_jax.registration import RegistrationConfig
+
+    rng = np.random.default_rng(7)
+    xyz, feat, mask = _clouds(rng, 6)
+    params = gcc.init_gcc(jax.random.key(3), CTX)
+    real = [2, 1, 4, 3]
+    rows = real + [real[0], real[0]]  # two padding slots
+    valid = np.arange(len(rows)) < len(real)
+    beta, sgv, _, _ = index_lib.verify_candidates(params, xyz[0], feat[0], mask[0], xyz[rows], feat[rows], mask[rows],
+                                                  valid, gcc_cfg=CTX, reg_cfg=RegistrationConfig())
+    want = gcc.score_candidate_sets(params, {"xyz": xyz[:1], "feat": feat[:1], "mask": mask[:1]},
+                                    {"xyz": xyz[real][None], "feat": feat[real][None], "mask": mask[real][None]}, CTX)
+    np.testing.assert_allclose(np.asarray(beta)[:4], np.asarray(want)[0], rtol=1e-5, atol=1e-6)
+    # Control: counting the padding as real candidates shifts the context.
+    beta_pad, _, _, _ = index_lib.verify_candidates(params, xyz[0], feat[0], mask[0], xyz[rows], feat[rows], mask[rows],
+                                                    None, gcc_cfg=CTX, reg_cfg=RegistrationConfig())
+    assert np.abs(np.asarray(beta_pad)[:4] - np.asarray(beta)[:4]).max() > 1e-4
