@@ -187,14 +187,14 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
     rows = np.arange(s) if anchors is None else np.asarray(anchors, np.int64)
     if rows.shape != (a_rows,) or (rows.size and (rows.min() < 0 or rows.max() >= s)):
         raise ValueError(f"score_candidates: anchors must be [A={a_rows}] rows in [0, {s}), got shape {rows.shape}")
-    if getattr(gcc_cfg, "context", "none") == "anchor":
-        if mesh is not None:
-            from geoadapt_jax import distributed
+    if mesh is not None:
+        from geoadapt_jax import distributed
 
-            gcc_params = distributed.replicate(gcc_params, mesh)
-            place, devices = (lambda x: distributed.shard_batch(x, mesh)), mesh.devices.size  # noqa: E731
-        else:
-            place, devices = jnp.asarray, 1
+        gcc_params = distributed.replicate(gcc_params, mesh)
+        place, devices = (lambda x: distributed.shard_batch(x, mesh)), mesh.devices.size  # noqa: E731
+    else:
+        place, devices = jnp.asarray, 1
+    if getattr(gcc_cfg, "context", "none") == "anchor":
         return _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
                                      devices)
     fn = _jitted_score_pairs() if score_fn is None else score_fn
@@ -202,14 +202,7 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
     cands = idx.reshape(-1)
     total = anchors.size
     chunk = int(max(1, min(chunk, total)))
-    if mesh is not None:
-        from geoadapt_jax import distributed
-
-        chunk = -(-chunk // mesh.devices.size) * mesh.devices.size
-        gcc_params = distributed.replicate(gcc_params, mesh)
-        place = lambda x: distributed.shard_batch(x, mesh)  # noqa: E731
-    else:
-        place = jnp.asarray
+    chunk = -(-chunk // devices) * devices
     beta = np.empty(total, np.float32)
     with tqdm(total=total, desc="GCC pairs", unit="pair", disable=not progress) as bar:
         for start in range(0, total, chunk):

@@ -137,20 +137,25 @@ def _embed_clouds(model_params, model_cfg, dataset, indices, pre_cfg, batch, see
     return e["xyz"], e["mask"], e["local"]
 
 
-def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):
-    """Profiles [P, K] of rows pairs [P, 2] (positions into the cloud arrays), fixed-size calls."""
-    fn = jax.jit(gcc.pair_profiles, static_argnums=(2,))
-    out = []
+def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk):
+    """Outputs of jitted fn(batch_a, batch_b, gcc_cfg) over rows pairs [P, 2] (positions into the
+    cloud arrays) in fixed-size calls (the last padded: one compiled shape), concatenated."""
+    outs = []
     for s in range(0, len(pairs), chunk):
         rows = pairs[s : s + chunk]
         n = len(rows)
-        rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])  # one compiled shape
+        rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])
         a, b = rows[:, 0], rows[:, 1]
-        ba = {"xyz": xyz[a], "feat": local[a], "mask": mask[a]}
-        bb = {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}
-        prof, _ = fn(ba, bb, gcc_cfg)
-        out.append(np.asarray(prof)[:n])
-    return np.concatenate(out) if out else np.zeros((0, gcc_cfg.num_corr), np.float32)
+        res = fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
+                 {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg)
+        outs.append([np.asarray(r)[:n] for r in res])
+    return [np.concatenate(parts) for parts in zip(*outs)] if outs else None
+
+
+def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):
+    """Profiles [P, K] of rows pairs [P, 2]."""
+    out = _pair_calls(jax.jit(gcc.pair_profiles, static_argnums=(2,)), xyz, mask, local, pairs, gcc_cfg, chunk)
+    return out[0] if out else np.zeros((0, gcc_cfg.num_corr), np.float32)
 
 
 def _paired_rows(model_params, model_cfg, ds, labels, train_anchors, val_anchors, gcc_cfg, t, pre_cfg, rng, timings,
@@ -180,21 +185,12 @@ def _paired_rows(model_params, model_cfg, ds, labels, train_anchors, val_anchors
 
 
 def _profiles_and_scores(xyz, mask, local, pairs, gcc_cfg, chunk):
-    """(profiles [P, K], scores [P]) of rows pairs [P, 2], fixed-size calls."""
+    """(profiles [P, K], SGV scores [P]) of rows pairs [P, 2]."""
     fn = jax.jit(gcc.pair_profiles_and_scores, static_argnums=(2,))
-    prof, score = [], []
-    for s in range(0, len(pairs), chunk):
-        rows = pairs[s : s + chunk]
-        n = len(rows)
-        rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])
-        a, b = rows[:, 0], rows[:, 1]
-        p, _, sc = fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
-                      {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg)
-        prof.append(np.asarray(p)[:n])
-        score.append(np.asarray(sc)[:n])
-    if not prof:
+    out = _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk)
+    if not out:
         return np.zeros((0, gcc_cfg.num_corr), np.float32), np.zeros((0,), np.float32)
-    return np.concatenate(prof), np.concatenate(score)
+    return out[0], out[2]
 
 
 def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
