@@ -167,3 +167,20 @@ def test_fast_matching_breaks_ties_like_match_features():
     got = jax.jit(batched._nearest_in_b)(fa, fbz, mb)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert int(got[5]) == 12
+
+
+@pytest.mark.parametrize("m", [1, 2, 5, 64, 100])
+def test_tournament_argmin_equals_numpy_first_index(m):
+    # Exact ties, including between the first and last row and in padded sizes (m not a power
+    # of two): the tournament must return numpy's first index of the minimum in every column.
+    rng = np.random.default_rng(m)
+    s = rng.integers(0, 4, size=(m, 37)).astype(np.float32)  # many ties
+    s[:, 0] = 7.0  # a whole column tied
+    s[-1, 1] = -1.0
+    s[0, 2] = s[-1, 2] = -2.0
+    got = np.asarray(jax.jit(batched._first_argmin_rows)(jnp.asarray(s)))
+    np.testing.assert_array_equal(got, np.argmin(s, axis=0))
+    # Control: the last index among ties is a different answer on these inputs.
+    if m > 1:
+        last = m - 1 - np.argmin(s[::-1], axis=0)
+        assert not np.array_equal(got, last)

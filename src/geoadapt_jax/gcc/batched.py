@@ -169,17 +169,45 @@ def _first_rows(valid, num_corr):
     return jnp.where(corr_mask, rows, 0), corr_mask
 
 
+def _first_argmin_rows(s):
+    """First-index argmin along axis 0 of s [M, R] -> [R] int32 (as `jnp.argmin(s, axis=0)`).
+
+    A pairwise tournament: each round keeps, of rows 2i and 2i+1, the smaller (the even row on a
+    tie), so a row always stands for a contiguous block of indices and ties go to the lowest
+    index. Every round is an elementwise select over whole rows, which XLA on CPU fuses and
+    vectorises along R; argmin's variadic reduction, and min-then-min over the minor axis, are
+    not (the tournament is ~1.4x faster over the whole fast path at N=256-1024).
+    """
+    m = s.shape[0]
+    p2 = 1 << max(m - 1, 0).bit_length()
+    if p2 != m:  # pad to a power of two with rows that never win
+        s = jnp.concatenate([s, jnp.full((p2 - m,) + s.shape[1:], jnp.finfo(s.dtype).max, s.dtype)], axis=0)
+    idx = None
+    while s.shape[0] > 1:
+        a, b = s[0::2], s[1::2]
+        take_b = b < a
+        if idx is None:
+            even = 2 * lax.broadcasted_iota(jnp.int32, a.shape, 0)
+            idx = jnp.where(take_b, even + 1, even)
+        else:
+            idx = jnp.where(take_b, idx[1::2], idx[0::2])
+        s = jnp.where(take_b, b, a)
+    return jnp.zeros(s.shape[1:], jnp.int32) if idx is None else idx[0]
+
+
 def _nearest_in_b(fa_rows, fb, mb):
     """Feature nearest neighbour in b of each row of fa_rows -> [R] int32 (first among ties).
 
     fa_rows: [R, C] float32; fb: [M, C] float32 with masked rows already zeroed; mb: [M] bool.
-    Same arithmetic as `core.match_features` (|b|^2 - 2 a.b, masked b at half finfo.max); the
-    -2 is folded into b before the product, which is exact (a power of two).
+    Same key as `core.match_features` (|b|^2 - 2 a.b, masked b at half finfo.max), computed as
+    one [M, C+1] x [C+1, R] product: b's rows carry -2 b (exact: a power of two) and |b|^2, a's
+    rows carry a and 1. The product comes out b-major, so the argmin runs over whole rows.
     """
     big = 0.5 * jnp.finfo(fb.dtype).max
     key_b = jnp.where(mb, jnp.sum(fb * fb, axis=-1), big)
-    j, _ = core._first_argmin(key_b[None, :] + fa_rows @ (-2.0 * fb).T)
-    return j
+    lhs = jnp.concatenate([-2.0 * fb, key_b[:, None]], axis=1)
+    rhs = jnp.concatenate([fa_rows, jnp.ones_like(fa_rows[:, :1])], axis=1)
+    return _first_argmin_rows(lhs @ rhs.T)
 
 
 def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False):
