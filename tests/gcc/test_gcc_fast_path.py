@@ -184,3 +184,51 @@ def test_tournament_argmin_equals_numpy_first_index(m):
     if m > 1:
         last = m - 1 - np.argmin(s[::-1], axis=0)
         assert not np.array_equal(got, last)
+
+
+@pytest.mark.parametrize(
+    "cfg, na, nb",
+    [
+        (BASE, 48, 48),
+        (BASE, 80, 64),  # num_corr < Na
+        (BASE, 32, 40),  # num_corr > Na: empty slots
+        (dataclasses.replace(BASE, sort=False, scale=False, num_iters=3), 48, 48),
+        (dataclasses.replace(BASE, selection="best"), 64, 48),  # anchors repeated (rows depend on b)
+    ],
+)
+def test_candidate_sets_share_the_anchor_exactly(cfg, na, nb):
+    # Shared-anchor route (one product for all of an anchor's candidates, lengths of a once)
+    # against pair_profiles_and_scores of the repeated (anchor, candidate) pairs; padded slots
+    # hold NaN/inf, one candidate has no valid point and one anchor has none.
+    with jax.debug_nans(False), jax.debug_infs(False):  # the NaN/inf padding is the point here
+        rng = np.random.default_rng(na * nb)
+        a_n, k_n = 3, 5
+        ba, _ = _batches(rng, a_n, na, nb, poison=True)
+        _, bb = _batches(rng, a_n * k_n, na, nb, poison=True)
+        mb = np.asarray(bb["mask"]).copy()
+        mb[1] = False  # anchor 0's second candidate: no valid point
+        bb = dict(bb, mask=jnp.asarray(mb))
+        cands = {k: v.reshape((a_n, k_n) + v.shape[1:]) for k, v in bb.items()}  # anchor 2 fully masked (_batches)
+        prof, score = jax.jit(gcc.candidate_set_profiles, static_argnums=2)(ba, cands, cfg)
+        rep = {k: jnp.repeat(v, k_n, axis=0) for k, v in ba.items()}
+        want_prof, want_cm, want_score = jax.jit(gcc.pair_profiles_and_scores, static_argnums=2)(rep, bb, cfg)
+        np.testing.assert_allclose(np.asarray(prof).reshape(a_n * k_n, -1), np.asarray(want_prof), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(score).reshape(-1), np.asarray(want_score), rtol=1e-5, atol=1e-7)
+        assert np.all(np.isfinite(np.asarray(prof)))
+        assert not np.any(np.asarray(prof)[0, 1]) and not np.any(np.asarray(prof)[2])
+        # Control: candidates swapped between anchors give other profiles (the anchor matters).
+        swapped = {k: v[::-1] for k, v in cands.items()}
+        other, _ = gcc.candidate_set_profiles(ba, swapped, cfg)
+        assert np.abs(np.asarray(other)[0] - np.asarray(prof)[0]).max() > 1e-2
+
+
+def test_candidate_set_betas_equal_score_pairs_on_the_fast_route():
+    rng = np.random.default_rng(21)
+    ba, _ = _batches(rng, 2, 48, 48)
+    _, bb = _batches(rng, 8, 48, 48)
+    cands = {k: v.reshape((2, 4) + v.shape[1:]) for k, v in bb.items()}
+    params = gcc.init_gcc(jax.random.key(3), BASE)
+    got = np.asarray(jax.jit(gcc.score_candidate_sets, static_argnums=3)(params, ba, cands, BASE))
+    rep = {k: jnp.repeat(v, 4, axis=0) for k, v in ba.items()}
+    want = np.asarray(_fast(params, rep, bb, config=BASE)).reshape(2, 4)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)

@@ -5,6 +5,7 @@ Pure functions, each usable under `jit`, `vmap` and `grad`; see docs/gcc.md for 
 
 from geoadapt_jax.gcc.batched import (
     auto_chunk_size,
+    candidate_set_profiles,
     chunked_vmap,
     pair_profiles,
     pair_profiles_and_scores,
@@ -59,6 +60,7 @@ __all__ = [
     "pair_profile_and_score",
     "pair_profiles",
     "pair_profiles_and_scores",
+    "candidate_set_profiles",
     "score_candidate_sets",
     "score_pairs",
     "score_pairs_logits",

@@ -169,45 +169,64 @@ def _first_rows(valid, num_corr):
     return jnp.where(corr_mask, rows, 0), corr_mask
 
 
-def _first_argmin_rows(s):
-    """First-index argmin along axis 0 of s [M, R] -> [R] int32 (as `jnp.argmin(s, axis=0)`).
+def _first_argmin_rows(s, axis=0):
+    """First-index argmin along `axis` of s (as `jnp.argmin(s, axis)`) -> int32, that axis dropped.
 
     A pairwise tournament: each round keeps, of rows 2i and 2i+1, the smaller (the even row on a
     tie), so a row always stands for a contiguous block of indices and ties go to the lowest
     index. Every round is an elementwise select over whole rows, which XLA on CPU fuses and
-    vectorises along R; argmin's variadic reduction, and min-then-min over the minor axis, are
-    not (the tournament is ~1.4x faster over the whole fast path at N=256-1024).
+    vectorises along the trailing axes; argmin's variadic reduction, and min-then-min over the
+    minor axis, are not (the tournament is ~1.4x faster over the whole fast path at N=256-1024).
     """
-    m = s.shape[0]
+    m = s.shape[axis]
     p2 = 1 << max(m - 1, 0).bit_length()
-    if p2 != m:  # pad to a power of two with rows that never win
-        s = jnp.concatenate([s, jnp.full((p2 - m,) + s.shape[1:], jnp.finfo(s.dtype).max, s.dtype)], axis=0)
+    if p2 != m:  # pad to a power of two with rows that lose every comparison they tie
+        shape = list(s.shape)
+        shape[axis] = p2 - m
+        s = jnp.concatenate([s, jnp.full(shape, jnp.finfo(s.dtype).max, s.dtype)], axis=axis)
+
+    def half(x, start):
+        return lax.slice_in_dim(x, start, None, 2, axis)
+
     idx = None
-    while s.shape[0] > 1:
-        a, b = s[0::2], s[1::2]
+    while s.shape[axis] > 1:
+        a, b = half(s, 0), half(s, 1)
         take_b = b < a
         if idx is None:
-            even = 2 * lax.broadcasted_iota(jnp.int32, a.shape, 0)
+            even = 2 * lax.broadcasted_iota(jnp.int32, a.shape, axis)
             idx = jnp.where(take_b, even + 1, even)
         else:
-            idx = jnp.where(take_b, idx[1::2], idx[0::2])
+            idx = jnp.where(take_b, half(idx, 1), half(idx, 0))
         s = jnp.where(take_b, b, a)
-    return jnp.zeros(s.shape[1:], jnp.int32) if idx is None else idx[0]
+    if idx is None:
+        return jnp.zeros(jnp.squeeze(s, axis).shape, jnp.int32)
+    return jnp.squeeze(idx, axis)
+
+
+def _match_lhs(fb, mb):
+    """b's side of the matching product: [..., M, C] features, [..., M] mask -> [..., M, C+1].
+
+    Rows carry -2 b (exact: a power of two) and |b|^2, masked rows 0 and half finfo.max, so
+    that a row times (a, 1) is `core.match_features`' key |b|^2 - 2 a.b.
+    """
+    fb = jnp.where(mb[..., None], fb, 0.0)
+    key_b = jnp.where(mb, jnp.sum(fb * fb, axis=-1), 0.5 * jnp.finfo(fb.dtype).max)
+    return jnp.concatenate([-2.0 * fb, key_b[..., None]], axis=-1)
+
+
+def _match_rhs(fa_rows):
+    """a's side of the matching product: [R, C] -> [R, C+1] (a, 1)."""
+    return jnp.concatenate([fa_rows, jnp.ones_like(fa_rows[:, :1])], axis=1)
 
 
 def _nearest_in_b(fa_rows, fb, mb):
     """Feature nearest neighbour in b of each row of fa_rows -> [R] int32 (first among ties).
 
-    fa_rows: [R, C] float32; fb: [M, C] float32 with masked rows already zeroed; mb: [M] bool.
-    Same key as `core.match_features` (|b|^2 - 2 a.b, masked b at half finfo.max), computed as
-    one [M, C+1] x [C+1, R] product: b's rows carry -2 b (exact: a power of two) and |b|^2, a's
-    rows carry a and 1. The product comes out b-major, so the argmin runs over whole rows.
+    fa_rows: [R, C] float32; fb: [M, C] float32; mb: [M] bool. Same key as
+    `core.match_features`, computed as one [M, C+1] x [C+1, R] product (`_match_lhs`); it comes
+    out b-major, so the argmin runs over whole rows.
     """
-    big = 0.5 * jnp.finfo(fb.dtype).max
-    key_b = jnp.where(mb, jnp.sum(fb * fb, axis=-1), big)
-    lhs = jnp.concatenate([-2.0 * fb, key_b[:, None]], axis=1)
-    rhs = jnp.concatenate([fa_rows, jnp.ones_like(fa_rows[:, :1])], axis=1)
-    return _first_argmin_rows(lhs @ rhs.T)
+    return _first_argmin_rows(_match_lhs(fb, mb) @ _match_rhs(fa_rows).T)
 
 
 def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False):
@@ -227,19 +246,25 @@ def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCC
         # One-directional "first": valid = mask_a & (b has a point), known before matching.
         rows_a, corr_mask = _first_rows(ma & jnp.any(mb), k)
         fa = jnp.where(ma[:, None], feat_a, 0.0)[rows_a]
-        fb = jnp.where(mb[:, None], feat_b, 0.0)
-        rows_b = jnp.where(corr_mask, _nearest_in_b(fa, fb, mb), 0)
+        rows_b = jnp.where(corr_mask, _nearest_in_b(fa, feat_b, mb), 0)
     # [3, K] coordinate rows of the kept correspondences (padded points zeroed before gathering).
     ca = jnp.where(ma[:, None], xyz_a, 0.0).T[:, rows_a]
     cb = jnp.where(mb[:, None], xyz_b, 0.0).T[:, rows_b]
-    sa = 0.0
-    sb = 0.0
-    for c in range(3):
-        d = ca[c][:, None] - ca[c][None, :]
-        sa = sa + d * d
-        d = cb[c][:, None] - cb[c][None, :]
-        sb = sb + d * d
-    diff = jnp.sqrt(sa + core._SQRT_EPS) - jnp.sqrt(sb + core._SQRT_EPS)
+    return _profile_from_rows(_lengths(ca), cb, corr_mask, config, with_score)
+
+
+def _lengths(c):
+    """Pairwise lengths of the columns of c [3, K] -> [K, K] (sqrt(|x_i - x_j|^2 + eps))."""
+    sq = 0.0
+    for i in range(3):
+        d = c[i][:, None] - c[i][None, :]
+        sq = sq + d * d
+    return jnp.sqrt(sq + core._SQRT_EPS)
+
+
+def _profile_from_rows(len_a, cb, corr_mask, config: GCCConfig, with_score: bool):
+    """Profile (and SGV score) from a's pairwise lengths [K, K] and b's kept coordinates [3, K]."""
+    diff = len_a - _lengths(cb)
     # No diagonal select: d_ii = sqrt(eps) on both sides, so m_ii = 1 exactly. No mask select:
     # the masks are applied to v below. m is exactly symmetric, so v @ m = m @ v.
     m = jnp.maximum(0.0, 1.0 - diff * diff * (1.0 / (config.d_thr * config.d_thr)))
@@ -265,6 +290,53 @@ def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCC
     if with_score:
         return e, corr_mask, score
     return e, corr_mask
+
+
+def _shares_anchor_rows(config: GCCConfig) -> bool:
+    """True when a pair's kept rows of a depend only on a (dense path, one-directional "first")."""
+    return config.block_size is None and not config.mutual and config.selection == "first"
+
+
+# Bytes of one matching product [candidates, Nb, K] in `_anchor_profiles` (per loop step).
+_MATCH_BYTES = 16 << 20
+
+
+def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool):
+    """Profiles of one anchor against K candidates, sharing the anchor's work -> per-pair results.
+
+    Args:
+      xyz_a, feat_a, mask_a: the anchor, [Na, 3], [Na, C], [Na] bool.
+      xyz_b, feat_b, mask_b: its candidates, [K, Nb, 3], [K, Nb, C], [K, Nb] bool.
+    Returns what `_fast_pair_profile` returns for each (anchor, candidate), stacked on a leading
+    K axis. Valid only when `_shares_anchor_rows(config)`: then the kept rows of the anchor are
+    the same for every candidate (a candidate with no valid point keeps none), so the anchor's
+    rows, features and pairwise lengths are computed once, and its features meet all the
+    candidates' in one [K Nb, C+1] x [C+1, num_corr] product per loop step instead of K small ones.
+    """
+    k = config.num_corr
+    ma = jnp.asarray(mask_a, bool)
+    mb = jnp.asarray(mask_b, bool)
+    kk, nb = mb.shape
+    rows_a, kept = _first_rows(ma, k)
+    corr = kept[None, :] & jnp.any(mb, axis=1)[:, None]  # [K, num_corr]
+    rhs = _match_rhs(jnp.where(ma[:, None], feat_a, 0.0)[rows_a])  # [num_corr, C+1]
+    len_a = _lengths(jnp.where(ma[:, None], xyz_a, 0.0).T[:, rows_a])
+
+    def match(fb, mbc):  # [c, Nb, C], [c, Nb] -> [c, num_corr]; as `_nearest_in_b` per candidate
+        lhs = _match_lhs(fb, mbc)
+        c = lhs.shape[0]
+        prod = (lhs.reshape(c * nb, -1) @ rhs.T).reshape(c, nb, k)
+        return _first_argmin_rows(prod, axis=1)
+
+    per_cand = 4 * nb * k
+    rows_b = _chunked(match, (feat_b, mb), max(1, _MATCH_BYTES // per_cand))
+    rows_b = jnp.where(corr, rows_b, 0)
+
+    def one(xb, mbi, rb, cm):
+        cb = jnp.where(mbi[:, None], xb, 0.0).T[:, rb]
+        return _profile_from_rows(len_a, cb, cm, config, with_score)
+
+    return chunked_vmap(one, (xyz_b, mb, rows_b, corr), auto_chunk_size(kk, k, nb, config))
 
 
 def _check_batch(name, batch):
@@ -345,12 +417,44 @@ def score_candidate_sets(params, anchors, candidates, config: GCCConfig, valid=N
     a, n = anchors["mask"].shape
     if candidates["mask"].ndim != 3 or candidates["mask"].shape[0] != a:
         raise ValueError(f"score_candidate_sets: candidates' mask must be [A={a}, K, N], got {candidates['mask'].shape}")
-    kk = candidates["mask"].shape[1]
-    rep = {k: jnp.repeat(jnp.asarray(anchors[k]), kk, axis=0) for k in ("xyz", "feat", "mask")}
-    flat = {k: jnp.reshape(jnp.asarray(candidates[k]), (a * kk,) + candidates[k].shape[2:]) for k in ("xyz", "feat", "mask")}
-    profiles, _, scores = pair_profiles_and_scores(rep, flat, config)
-    logits = classifier.candidate_logits(params, profiles.reshape(a, kk, -1), scores.reshape(a, kk), config, valid)
+    profiles, scores = _candidate_set_profiles(anchors, candidates, config, config.context == "anchor")
+    logits = classifier.candidate_logits(params, profiles, scores, config, valid)
     return jax.nn.sigmoid(logits)
+
+
+def candidate_set_profiles(anchors, candidates, config: GCCConfig):
+    """Inlier profiles and SGV scores of A anchors against K candidates each.
+
+    Args: anchors / candidates / config as `score_candidate_sets`.
+    Returns: ([A, K, num_corr] float32 profiles, [A, K] float32 SGV scores); the same numbers as
+    `pair_profiles_and_scores` of the A*K (anchor, candidate) pairs, within float32 rounding.
+
+    On the dense path with one-directional "first" selection (the default) each anchor's own
+    work (kept rows, features, pairwise lengths) is done once for its K candidates and the
+    feature matching of a loop step is one matrix product; otherwise the anchors are repeated.
+    Anchors run one after another (each against all its candidates, chunked), so the working
+    set is one anchor's, whatever A.
+    """
+    return _candidate_set_profiles(anchors, candidates, config, True)
+
+
+def _candidate_set_profiles(anchors, candidates, config: GCCConfig, with_score: bool):
+    """`candidate_set_profiles`; with_score=False returns zeros for the scores (not computed)."""
+    a = anchors["mask"].shape[0]
+    kk = candidates["mask"].shape[1]
+    if not _shares_anchor_rows(config):
+        rep = {k: jnp.repeat(jnp.asarray(anchors[k]), kk, axis=0) for k in ("xyz", "feat", "mask")}
+        flat = {k: jnp.reshape(jnp.asarray(candidates[k]), (a * kk,) + candidates[k].shape[2:])
+                for k in ("xyz", "feat", "mask")}
+        profiles, _, scores = pair_profiles_and_scores(rep, flat, config)
+        return profiles.reshape(a, kk, -1), scores.reshape(a, kk)
+    args = tuple(jnp.asarray(d[k]) for d in (anchors, candidates) for k in ("xyz", "feat", "mask"))
+
+    def one_anchor(xa, fa, ma, xb, fb, mb):
+        out = _anchor_profiles(xa, fa, ma, xb, fb, mb, config, with_score)
+        return out[0], (out[2] if with_score else jnp.zeros(out[0].shape[:1], out[0].dtype))
+
+    return chunked_vmap(one_anchor, args, 1)
 
 
 def score_pairs_logits(params, batch_a, batch_b, config: GCCConfig):
