@@ -1,8 +1,12 @@
 """GCC throughput: pairs per second of `gcc.score_pairs` against baselines, same run, same inputs.
 
-Measured per N (points per cloud = correspondences per pair) and power-iteration count, with
-50 candidate pairs per query (the paper's K):
-  * jax: `score_pairs` (matching + M + leading eigenvector + sort/scale + MLP), jitted, float32.
+Measured per N (points per cloud = correspondences per pair) and power-iteration count, on
+one query against 50 candidates (the paper's K; `make_query_inputs`), given to every method as
+the same 50 pairs:
+  * jax: `score_pairs` (matching + M + leading eigenvector + sort/scale + MLP), jitted, float32;
+    it treats the 50 pairs as independent (the query's work is redone for each).
+  * jax per query: `score_candidate_sets` on the same query and candidates, which does the
+    query's share of the work once (its kept rows, pairwise lengths; one matching product).
   * ref: `gcc.batched._score_pairs_reference`, the plain chunked vmap of the one-pair functions
     (the former `score_pairs`); same inputs, beta difference reported.
   * torch: an SGV-style batched formulation in PyTorch (CPU): matching by mm + argmin, lengths by
@@ -47,6 +51,29 @@ def make_inputs(p, n, c=16, seed=0):
     fb = (fa + 0.2 * rng.normal(size=(p, n, c))).astype(np.float32)
     mask = np.ones((p, n), bool)
     return {"xyz": xa, "feat": fa, "mask": mask}, {"xyz": xb, "feat": fb, "mask": mask}
+
+
+def make_query_inputs(k, n, c=16, seed=0):
+    """One query against k candidates, as k pairs (the query repeated in batch_a).
+
+    Each candidate sees the query from its own rigid motion; a share of its points that
+    falls from 90% (the first candidate) to 0% (the last) are the query's, the rest are new.
+    """
+    rng = np.random.default_rng(seed)
+    xa = rng.uniform(-40, 40, size=(n, 3)).astype(np.float32)
+    fa = rng.normal(size=(n, c)).astype(np.float32)
+    xb = np.empty((k, n, 3), np.float32)
+    fb = np.empty((k, n, c), np.float32)
+    for j in range(k):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        xb[j] = xa @ q.T + rng.normal(size=3) * 5.0 + rng.normal(size=(n, 3)) * 0.05
+        fb[j] = fa + 0.2 * rng.normal(size=(n, c))
+        new = rng.uniform(size=n) >= 0.9 * (1.0 - j / max(k - 1, 1))
+        xb[j, new] = rng.uniform(-40, 40, size=(int(new.sum()), 3))
+        fb[j, new] = rng.normal(size=(int(new.sum()), c))
+    mask = np.ones((k, n), bool)
+    return ({"xyz": np.repeat(xa[None], k, 0), "feat": np.repeat(fa[None], k, 0), "mask": mask},
+            {"xyz": xb, "feat": fb, "mask": mask})
 
 
 def timeit(fn, min_reps=3, budget_s=3.0):
@@ -126,9 +153,11 @@ def main(argv=None):
     rss0 = _rss_peak_mib()
     rows = []
     for n in sizes:
-        ba, bb = make_inputs(p, n)
+        ba, bb = make_query_inputs(p, n)
         jba = jax.tree_util.tree_map(jnp.asarray, ba)
         jbb = jax.tree_util.tree_map(jnp.asarray, bb)
+        query = {k: v[:1] for k, v in jba.items()}
+        cands = {k: v[None] for k, v in jbb.items()}
         for it in iters:
             cfg = gcc.GCCConfig(num_corr=n, num_iters=it)
             params = gcc.init_gcc(jax.random.key(0), cfg)
@@ -144,9 +173,17 @@ def main(argv=None):
             for _ in range(2):
                 t_jax = min(t_jax, timeit(lambda: f(params, jba, jbb, config=cfg).block_until_ready(), reps, budget / 2))
                 t_ref = min(t_ref, timeit(lambda: f_ref(params, jba, jbb, config=cfg).block_until_ready(), reps, budget / 2))
+            f_q = jax.jit(gcc.score_candidate_sets, static_argnames="config")
+            temp_q = f_q.lower(params, query, cands, config=cfg).compile().memory_analysis().temp_size_in_bytes
+            got_q = np.asarray(f_q(params, query, cands, config=cfg))[0]
+            t_q = float("inf")
+            for _ in range(2):
+                t_q = min(t_q, timeit(lambda: f_q(params, query, cands, config=cfg).block_until_ready(), reps, budget / 2))
             row = {"N": n, "iters": it, "jax_pairs_s": p / t_jax, "xla_temp_mib": temp / 2**20,
                    "chunk": gcc.auto_chunk_size(p, n, n, cfg), "ref_pairs_s": p / t_ref,
-                   "speedup_vs_ref": t_ref / t_jax, "ref_diff": float(np.abs(got - want).max())}
+                   "speedup_vs_ref": t_ref / t_jax, "ref_diff": float(np.abs(got - want).max()),
+                   "query_pairs_s": p / t_q, "query_temp_mib": temp_q / 2**20,
+                   "query_diff": float(np.abs(got_q - got).max())}
             if torch is not None and n <= args.torch_max_n:
                 run_t = torch_scorer(torch, params, cfg)
                 ref = run_t(ba, bb)
@@ -155,6 +192,7 @@ def main(argv=None):
                 t_t = timeit(lambda: run_t(ba, bb), 2 if n <= 1024 else 1, budget)
                 row["torch_pairs_s"] = p / t_t
                 row["speedup_vs_torch"] = t_t / t_jax
+                row["query_vs_torch"] = t_t / t_q
             # Eigenvector step alone: ours vs numpy eigh on the same matrices.
             k = p if n <= 512 else (8 if n <= 1024 else 2)
             mats = jax.jit(jax.vmap(lambda a, b: gcc.consistency_matrix(a, b, cfg.d_thr)))(jba["xyz"][:k], jbb["xyz"][:k])
@@ -169,17 +207,20 @@ def main(argv=None):
     rss = _rss_peak_mib() - rss0
 
     lines = [
-        "| N | iters | chunk | jax pairs/s | reference pairs/s | jax / reference | torch pairs/s | jax / torch "
-        "| eigvec step: jax / eigh | XLA temp MiB | max abs beta diff vs reference | vs torch |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| N | iters | chunk | jax pairs/s | reference pairs/s | jax / reference | per query pairs/s | torch pairs/s "
+        "| jax / torch | per query / torch | eigvec step: jax / eigh | XLA temp MiB (per query) "
+        "| max abs beta diff vs reference | per query | vs torch |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    nan = float("nan")
     for r in rows:
         lines.append(
             f"| {r['N']} | {r['iters']} | {r['chunk']} | {r['jax_pairs_s']:.0f} | {r['ref_pairs_s']:.0f} | "
-            f"{r['speedup_vs_ref']:.1f}x | "
-            f"{r.get('torch_pairs_s', float('nan')):.0f} | {r.get('speedup_vs_torch', float('nan')):.1f}x | "
-            f"{r['eig_speedup_vs_eigh']:.0f}x | {r['xla_temp_mib']:.0f} | {r['ref_diff']:.1e} | "
-            f"{r.get('max_abs_diff', float('nan')):.1e} |"
+            f"{r['speedup_vs_ref']:.1f}x | {r['query_pairs_s']:.0f} | "
+            f"{r.get('torch_pairs_s', nan):.0f} | {r.get('speedup_vs_torch', nan):.1f}x | "
+            f"{r.get('query_vs_torch', nan):.1f}x | "
+            f"{r['eig_speedup_vs_eigh']:.0f}x | {r['xla_temp_mib']:.0f} ({r['query_temp_mib']:.0f}) | "
+            f"{r['ref_diff']:.1e} | {r['query_diff']:.1e} | {r.get('max_abs_diff', nan):.1e} |"
         )
     table = "\n".join(lines)
     print(table)

@@ -109,3 +109,30 @@ def test_sgv_scores_match_per_pair():
     want = [float(gcc.sgv_score(ba["xyz"][i], bb["xyz"][i], mask[i], 1.0, 5)) for i in range(6)]
     np.testing.assert_allclose(got, want, rtol=1e-5)
     assert got[0] > 3 * got[1]  # pair 0 is half inliers, pair 1 has no geometry
+
+
+def test_candidate_set_memory_bound_at_4096_points_50_candidates():
+    # One query against 50 candidates of 4096 points through the shared-anchor route, compiled
+    # only: within 1 GiB of XLA temporaries. Control: the route's matching step for all 50
+    # candidates at once (a larger per-step product budget) needs far more.
+    cfg = gcc.GCCConfig(num_corr=4096)
+    k, n, c = 50, 4096, 16
+    spec = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
+    anchor = {"xyz": spec(1, n, 3), "feat": spec(1, n, c), "mask": jax.ShapeDtypeStruct((1, n), jnp.bool_)}
+    cands = {"xyz": spec(1, k, n, 3), "feat": spec(1, k, n, c), "mask": jax.ShapeDtypeStruct((1, k, n), jnp.bool_)}
+    params = jax.eval_shape(lambda: gcc.init_gcc(jax.random.key(0), cfg))
+
+    def temp():
+        f = jax.jit(lambda p, a, b: gcc.score_candidate_sets(p, a, b, cfg))  # a new trace each time
+        return f.lower(params, anchor, cands).compile().memory_analysis().temp_size_in_bytes
+
+    used = temp()
+    assert used < (1 << 30), used
+    from geoadapt_jax.gcc import batched
+
+    saved = batched._MATCH_BYTES
+    try:
+        batched._MATCH_BYTES = k * n * n * 4
+        assert temp() > 2 * used
+    finally:
+        batched._MATCH_BYTES = saved

@@ -11,6 +11,8 @@ one-pair functions (within float32 rounding), computed in the orders XLA on CPU 
   * with `selection="first"` and one-directional matching, which rows of a are kept depends only
     on the masks, so only those `num_corr` rows are matched (not all Na);
   * the row selection is a cumulative count plus a scatter, not a stable argsort;
+  * matching is one product per pair with |b|^2 folded in, laid out b-major, and its
+    first-index argmin a pairwise tournament over whole rows (`_first_argmin_rows`);
   * M is built without its mask/diagonal selects (its diagonal is exactly 1 already) and the
     masks act on the power-iteration vector instead, (M o m m^T) v = m o (M (m o v));
   * the descending sort of the (non-negative) profile sorts its int32 bit patterns, which order
@@ -19,6 +21,10 @@ one-pair functions (within float32 rounding), computed in the orders XLA on CPU 
     of a chunk read M from cache instead of from memory.
 `_score_pairs_reference` keeps the direct composition of the one-pair functions; tests check
 the two against each other and the benchmark uses it as its baseline.
+
+`score_candidate_sets` / `candidate_set_profiles` take pairs as anchors and their candidates
+and, on the same route, do each anchor's share once (`_anchor_profiles`): its kept rows,
+features and pairwise lengths, and one matching product for several candidates at a time.
 """
 
 from __future__ import annotations
@@ -297,8 +303,9 @@ def _shares_anchor_rows(config: GCCConfig) -> bool:
     return config.block_size is None and not config.mutual and config.selection == "first"
 
 
-# Bytes of one matching product [candidates, Nb, K] in `_anchor_profiles` (per loop step).
-_MATCH_BYTES = 16 << 20
+# Bytes of one matching product [candidates, Nb, K] in `_anchor_profiles` (per loop step): larger
+# products leave the cache before the argmin tournament reads them (slower from N = 512 up).
+_MATCH_BYTES = 4 << 20
 
 
 def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool):
