@@ -415,13 +415,13 @@ def score_candidate_sets(params, anchors, candidates, config: GCCConfig, valid=N
       valid: [A, K] bool or None; invalid candidates (padding) are left out of the context and
         their betas are meaningless.
 
-    Jit-, vmap- and shard-friendly like `score_pairs` (the A*K pairs run through the same
-    chunked loop).
+    Jit- and vmap-friendly like `score_pairs`; anchors run one after another, each against all
+    its candidates (`candidate_set_profiles`).
     """
     for k in ("xyz", "feat", "mask"):
         if k not in anchors or k not in candidates:
             raise ValueError(f"score_candidate_sets: anchors and candidates need key {k!r}")
-    a, n = anchors["mask"].shape
+    a = anchors["mask"].shape[0]
     if candidates["mask"].ndim != 3 or candidates["mask"].shape[0] != a:
         raise ValueError(f"score_candidate_sets: candidates' mask must be [A={a}, K, N], got {candidates['mask'].shape}")
     profiles, scores = _candidate_set_profiles(anchors, candidates, config, config.context == "anchor")
@@ -453,8 +453,9 @@ def _candidate_set_profiles(anchors, candidates, config: GCCConfig, with_score: 
         rep = {k: jnp.repeat(jnp.asarray(anchors[k]), kk, axis=0) for k in ("xyz", "feat", "mask")}
         flat = {k: jnp.reshape(jnp.asarray(candidates[k]), (a * kk,) + candidates[k].shape[2:])
                 for k in ("xyz", "feat", "mask")}
-        profiles, _, scores = pair_profiles_and_scores(rep, flat, config)
-        return profiles.reshape(a, kk, -1), scores.reshape(a, kk)
+        out = _profiles(rep, flat, config, fast=True, with_score=with_score)
+        scores = out[2] if with_score else jnp.zeros(out[0].shape[:1], out[0].dtype)
+        return out[0].reshape(a, kk, -1), scores.reshape(a, kk)
     args = tuple(jnp.asarray(d[k]) for d in (anchors, candidates) for k in ("xyz", "feat", "mask"))
 
     def one_anchor(xa, fa, ma, xb, fb, mb):

@@ -137,15 +137,17 @@ def _embed_clouds(model_params, model_cfg, dataset, indices, pre_cfg, batch, see
     return e["xyz"], e["mask"], e["local"]
 
 
-def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk):
+def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk, sets=False):
     """Outputs of jitted fn(batch_a, batch_b, gcc_cfg) over rows pairs [P, 2] (positions into the
-    cloud arrays) in fixed-size calls (the last padded: one compiled shape), concatenated."""
+    cloud arrays) in fixed-size calls (the last padded: one compiled shape), concatenated.
+    sets=True: pairs is [A, 1 + K], an anchor and its K candidates per row, and batch_b is the
+    candidates' [A, K, ...] (for `gcc.candidate_set_profiles`)."""
     outs = []
     for s in range(0, len(pairs), chunk):
         rows = pairs[s : s + chunk]
         n = len(rows)
         rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])
-        a, b = rows[:, 0], rows[:, 1]
+        a, b = rows[:, 0], (rows[:, 1:] if sets else rows[:, 1])
         res = fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
                  {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg)
         outs.append([np.asarray(r)[:n] for r in res])
@@ -184,15 +186,6 @@ def _paired_rows(model_params, model_cfg, ds, labels, train_anchors, val_anchors
     return train_prof, val_prof, train_rows, val_rows
 
 
-def _profiles_and_scores(xyz, mask, local, pairs, gcc_cfg, chunk):
-    """(profiles [P, K], SGV scores [P]) of rows pairs [P, 2]."""
-    fn = jax.jit(gcc.pair_profiles_and_scores, static_argnums=(2,))
-    out = _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk)
-    if not out:
-        return np.zeros((0, gcc_cfg.num_corr), np.float32), np.zeros((0,), np.float32)
-    return out[0], out[2]
-
-
 def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
     """Anchor-context training rows: (features [A*K, W], labels [A*K], kept [A*K] bool); each
     anchor's K candidates are its nearest clouds by global descriptor (itself excluded)."""
@@ -210,9 +203,11 @@ def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
     xyz, mask, local = _embed_clouds(model_params, model_cfg, ds, needed, pre_cfg, int(t["embed_batch"]), t["seed"])
     where = np.full(len(ds), -1, np.int64)
     where[needed] = np.arange(needed.size)
-    pairs = np.stack([np.repeat(where[anchors], k), where[cand.ravel()]], axis=1)
-    prof, score = _profiles_and_scores(xyz, mask, local, pairs, gcc_cfg, int(t["profile_chunk"]))
-    feats = np.asarray(gcc.context_features(prof.reshape(len(anchors), k, -1), score.reshape(len(anchors), k)))
+    # Whole anchors per call (about profile_chunk pairs), so each anchor's share is done once.
+    rows = np.concatenate([where[anchors][:, None], where[cand]], axis=1)  # [A, 1 + K]
+    fn = jax.jit(gcc.candidate_set_profiles, static_argnums=(2,))
+    prof, score = _pair_calls(fn, xyz, mask, local, rows, gcc_cfg, max(1, int(t["profile_chunk"]) // k), sets=True)
+    feats = np.asarray(gcc.context_features(prof, score))
     pos = np.asarray(ds.positions(), np.float64)
     dist = np.linalg.norm(pos[np.repeat(anchors, k)] - pos[cand.ravel()], axis=-1)
     labels = (dist <= float(t["pos_radius"])).astype(np.int64)
