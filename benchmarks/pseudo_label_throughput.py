@@ -3,10 +3,13 @@
 Retrieval: ``pseudo_labels.retrieve_topk`` (jitted, chunked, memory O(chunk x S)) against an
 unchunked numpy baseline (full [S, S] float32 distance matrix + full argsort), for S target
 clouds with 256-d descriptors and K = 50; how both grow with S.
-GCC scoring: ``pseudo_labels.score_candidates`` (fixed pair chunks of one compiled shape)
-against scoring the pairs one by one with a jitted ``gcc.pair_likelihood`` (timed on 100 pairs,
-scaled to S x K); the cost per cloud does not depend on S (K pairs per cloud), so it is
-measured at S = 4 and 8 and the end-to-end rate at larger S combines it with the retrieval.
+GCC scoring: ``pseudo_labels.score_candidates`` as the experiments call it (256 pairs per call,
+the GCC of experiments/common.py) on its default route (whole anchors per
+``gcc.score_candidate_sets`` call, each anchor's share done once) against the same pairs
+scored as independent pairs (``gcc.score_pairs`` passed as ``score_fn``) and one by one with a
+jitted ``gcc.pair_likelihood`` (timed on 100 pairs, scaled to S x K); the cost per cloud does
+not depend on S (K pairs per cloud), so it is measured at S = 8 and 16 (best of 5) and the end-to-end rate
+at larger S combines it with the retrieval.
 
 Every measurement runs in its own subprocess so its peak RSS (minus the RSS just before the
 timed call) is its own. Ratios are taken within this one run; the machine is noisy.
@@ -19,12 +22,15 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import queue
 import time
 
 import numpy as np
 
 K = 50
 D = 256
+PAIR_CHUNK = 256  # the experiments' pseudo.pair_chunk
+REPEATS = 5
 
 from _memory import PeakRSS as _PeakRSS  # noqa: E402  (benchmarks/ is on sys.path)
 
@@ -64,10 +70,7 @@ def _gcc_setup(s: int, n: int):
 
     from geoadapt_jax import gcc
 
-    # One pair per step of the in-call loop: on CPU a pair's [N, N] feature distances already
-    # fill the cache, and vmapping pairs was measured slower (8 pairs 1.5x, 32 pairs 2.4x the
-    # time per pair). On an accelerator a wider chunk_size is the better choice.
-    cfg = gcc.GCCConfig(num_corr=256, chunk_size=1)
+    cfg = gcc.GCCConfig(num_corr=256)  # the experiments' GCC: 10 iterations, context "none"
     params = gcc.init_gcc(jax.random.key(0), cfg)
     rng = np.random.default_rng(1)
     xyz = rng.uniform(-30, 30, (s, n, 3)).astype(np.float32)
@@ -77,17 +80,24 @@ def _gcc_setup(s: int, n: int):
     return gcc, cfg, params, xyz, feat, mask, idx
 
 
-def _gcc_ours(s: int, n: int, q):
+def _gcc_ours(s: int, n: int, route: str, q):
+    import jax
+
     from geoadapt_jax import pseudo_labels as pl
 
     gcc, cfg, params, xyz, feat, mask, idx = _gcc_setup(s, n)
-    pl.score_candidates(params, cfg, xyz[:2], feat[:2], mask[:2], np.zeros((2, 32), int), chunk=64,
-                        progress=False)  # compile the one chunk shape
+    # route "anchors": the default (whole anchors per gcc.score_candidate_sets call);
+    # "pairs": the same pairs as independent pairs, PAIR_CHUNK per gcc.score_pairs call.
+    score_fn = jax.jit(gcc.score_pairs, static_argnums=(3,)) if route == "pairs" else None
+    kw = dict(chunk=PAIR_CHUNK, progress=False, score_fn=score_fn)
+    beta = pl.score_candidates(params, cfg, xyz, feat, mask, idx, **kw)  # compiles the call shapes
     with _PeakRSS() as mem:
-        t = time.perf_counter()
-        pl.score_candidates(params, cfg, xyz, feat, mask, idx, chunk=64, progress=False)
-        dt = time.perf_counter() - t
-    q.put((dt, mem.delta, None))
+        dt = float("inf")
+        for _ in range(REPEATS):  # the machine is shared: best of a few
+            t = time.perf_counter()
+            pl.score_candidates(params, cfg, xyz, feat, mask, idx, **kw)
+            dt = min(dt, time.perf_counter() - t)
+    q.put((dt, mem.delta, beta))
 
 
 def _gcc_naive(s: int, n: int, q):
@@ -110,7 +120,13 @@ def _run(fn, *args):
     q = ctx.Queue()
     p = ctx.Process(target=fn, args=(*args, q))
     p.start()
-    out = q.get()
+    while True:  # a child that dies before reporting must not leave us waiting forever
+        try:
+            out = q.get(timeout=5)
+            break
+        except queue.Empty:
+            if not p.is_alive():
+                raise RuntimeError(f"{fn.__name__}{args}: the measuring process exited with code {p.exitcode}")
     p.join()
     return out
 
@@ -131,15 +147,18 @@ def main():
         print(f"S={s:6d}  chunked jit {t_ours:7.3f} s ({s / t_ours:9.0f} clouds/s, peak +{m_ours:7.1f} MiB)  "
               f"naive numpy {t_naive:7.3f} s (peak +{m_naive:7.1f} MiB)  speed-up {t_naive / t_ours:5.2f}x  "
               f"top-4 rows agree: {agree}")
-    print(f"GCC scoring, N={args.points} points, C=16, num_corr=256, K={K}")
+    print(f"GCC scoring, N={args.points} points, C=16, num_corr=256, 10 iterations, K={K}, {PAIR_CHUNK} pairs per call")
     gcc_rows = []
-    for s in (4, 8):
-        t_ours, m_ours, _ = _run(_gcc_ours, s, args.points)
+    for s in (8, 16):
+        t_ours, m_ours, b_ours = _run(_gcc_ours, s, args.points, "anchors")
+        t_pairs, m_pairs, b_pairs = _run(_gcc_ours, s, args.points, "pairs")
         t_naive, m_naive, _ = _run(_gcc_naive, s, args.points)
-        gcc_rows.append((s, t_ours, m_ours, t_naive, m_naive))
-        print(f"S={s:3d} ({s * K} pairs)  chunked {t_ours:7.2f} s ({s / t_ours:6.2f} clouds/s, {t_ours / s * 1e3:7.1f} "
-              f"ms/cloud, peak +{m_ours:6.1f} MiB)  one pair per call {t_naive:7.2f} s ({t_naive / s * 1e3:7.1f} "
-              f"ms/cloud)  speed-up {t_naive / t_ours:5.2f}x")
+        diff = float(np.abs(b_ours - b_pairs).max())
+        gcc_rows.append((s, t_ours, m_ours, t_pairs, m_pairs, t_naive, diff))
+        print(f"S={s:3d} ({s * K} pairs)  anchors {t_ours:6.2f} s ({s * K / t_ours:5.0f} pairs/s, {t_ours / s * 1e3:6.1f} "
+              f"ms/cloud, peak +{m_ours:6.1f} MiB)  pairs {t_pairs:6.2f} s ({s * K / t_pairs:5.0f} pairs/s, peak "
+              f"+{m_pairs:6.1f} MiB)  one pair per call {t_naive:6.2f} s  anchors/pairs {t_pairs / t_ours:4.2f}x  "
+              f"anchors/one {t_naive / t_ours:5.2f}x  max beta diff {diff:.1e}")
     per_cloud = gcc_rows[-1][1] / gcc_rows[-1][0]
     print("end-to-end pseudo-labelling (retrieval at S + GCC per cloud):")
     for s, t_ours, *_ in rows:

@@ -103,8 +103,29 @@ def test_process_shard_covers_range_once():
 
 
 # ------------------------------------------------------------------------------- pseudo-labels
+_PAIRS_JIT = jax.jit(gcc.score_pairs, static_argnums=(3,))
+
+
+def _record_candidate_sets(monkeypatch, seen):
+    """Route score_candidates' jitted candidate-set scorer through a recorder of how many devices
+    its anchors and its betas live on."""
+    real = pl._jitted_score_candidate_sets
+
+    def patched(mesh=None):
+        fn = real(mesh)
+
+        def wrapped(params, anchors, cands, cfg):
+            out = fn(params, anchors, cands, cfg)
+            seen.append((len(anchors["xyz"].sharding.device_set), len(out.sharding.device_set)))
+            return out
+
+        return wrapped
+
+    monkeypatch.setattr(pl, "_jitted_score_candidate_sets", patched)
+
+
 @pytest.mark.parametrize("ndev", [4, 2, 1])
-def test_sharded_pseudo_labels_equal_single_device(cpu_devices, ndev):
+def test_sharded_pseudo_labels_equal_single_device(cpu_devices, ndev, monkeypatch):
     desc, xyz, local, mask = _clouds(0)
     params = _gcc_params()
     a_pos, a_neg = _thresholds(pl.generate_pseudo_labels(desc, xyz, local, mask, params, GCC, k=5,
@@ -115,39 +136,48 @@ def test_sharded_pseudo_labels_equal_single_device(cpu_devices, ndev):
     assert single.positive.any() and single.negative.any() and not single.positive.all()
     mesh = distributed.make_mesh(cpu_devices[:ndev])
     seen = []
+    _record_candidate_sets(monkeypatch, seen)
     sharded = pl.generate_pseudo_labels(desc, xyz, local, mask, params, GCC, k=5, retrieval_chunk=5,
-                                        pair_chunk=14, progress=False, alpha_pos=a_pos, alpha_neg=a_neg, mesh=mesh,
-                                        score_fn=_recording(pl._jitted_score_pairs(), seen))
-    assert seen and set(seen) == {ndev}  # every chunk really was split over the mesh
+                                        pair_chunk=14, progress=False, alpha_pos=a_pos, alpha_neg=a_neg, mesh=mesh)
+    assert seen and set(seen) == {(ndev, ndev)}  # every call's anchors and betas really were split
     np.testing.assert_array_equal(sharded.candidates, single.candidates)
     np.testing.assert_allclose(sharded.betas, single.betas, rtol=1e-6, atol=1e-6)
     for f in ("anchors", "positive", "negative", "excluded"):
         np.testing.assert_array_equal(getattr(sharded, f), getattr(single, f))
+    # A pair scorer passed as score_fn gets its chunks of pairs split over the mesh too.
+    pairs_seen = []
+    by_pairs = pl.generate_pseudo_labels(desc, xyz, local, mask, params, GCC, k=5, retrieval_chunk=5,
+                                         pair_chunk=14, progress=False, alpha_pos=a_pos, alpha_neg=a_neg, mesh=mesh,
+                                         score_fn=_recording(_PAIRS_JIT, pairs_seen))
+    assert pairs_seen and set(pairs_seen) == {ndev}
+    np.testing.assert_allclose(by_pairs.betas, single.betas, rtol=1e-6, atol=1e-6)
     idx1, d1 = pl.retrieve_topk(desc, k=5, chunk=5)
     idx4, d4 = pl.retrieve_topk(desc, k=5, chunk=5, mesh=mesh)
     np.testing.assert_array_equal(idx4, idx1)
     np.testing.assert_allclose(d4, d1, rtol=1e-6, atol=1e-6)
 
 
-def test_sharded_scoring_compiles_once_per_mesh_and_control_is_unsplit(cpu_devices):
+def test_sharded_scoring_compiles_once_per_mesh_and_control_is_unsplit(cpu_devices, monkeypatch):
     desc, xyz, local, mask = _clouds(1)
     idx, _ = pl.retrieve_topk(desc, k=5)
     params = _gcc_params()
-    fn = pl._jitted_score_pairs()
     mesh = distributed.make_mesh(cpu_devices)
+    fn = pl._jitted_score_candidate_sets(mesh)
     pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=16, progress=False, mesh=mesh)
     size = fn._cache_size()
-    # 60 pairs in 4 chunks of 16, new values, the same jitted function: no new compilation.
+    # 12 anchors, 3 per call rounded up to 4 (the device count): new values, no new compilation.
     beta = pl.score_candidates(params, GCC, xyz * 1.01, local, mask, idx, chunk=16, progress=False, mesh=mesh)
     assert fn._cache_size() == size
     assert beta.shape == (12, 5) and np.all((beta > 0) & (beta < 1))
-    # A chunk that is not a multiple of 4 is rounded up (15 -> 16): still the same program.
+    # chunk 15 -> 3 anchors -> 4 per call: still the same program; chunk 25 -> 5 -> 8: a new one.
     pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=15, progress=False, mesh=mesh)
     assert fn._cache_size() == size
+    pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=25, progress=False, mesh=mesh)
+    assert fn._cache_size() == size + 1
     seen = []
-    pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=16, progress=False,
-                        score_fn=_recording(fn, seen))
-    assert set(seen) == {1}  # control: without a mesh nothing is split
+    _record_candidate_sets(monkeypatch, seen)
+    pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=16, progress=False)
+    assert set(seen) == {(1, 1)}  # control: without a mesh nothing is split
 
 
 def test_process_parts_merge_to_single_process_file(cpu_devices, tmp_path):

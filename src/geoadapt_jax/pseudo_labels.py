@@ -15,8 +15,9 @@ memory is O(chunk x S) and there is one compilation per (chunk, S, D, K).
 
 With ``mesh`` (a ``distributed.make_mesh`` mesh) the same jitted functions run data-parallel:
 retrieval splits each chunk of queries over the devices (database replicated) and GCC scoring
-splits each chunk of pairs (parameters replicated); chunks are rounded up to a multiple of the
-device count. ``mesh=None`` keeps the single-device path exactly as it was.
+splits each call's anchors (parameters replicated; each device scores its anchors against all
+their candidates); chunks are rounded up to a multiple of the device count. ``mesh=None`` keeps
+the single-device path.
 """
 
 from __future__ import annotations
@@ -108,27 +109,37 @@ def retrieve_topk(desc, k: int = 50, chunk: int = 1024, exclude_self: bool = Tru
 
 
 @functools.lru_cache(maxsize=None)
-def _jitted_score_pairs():
+def _jitted_score_candidate_sets(mesh=None):
+    """`gcc.score_candidate_sets` jitted (config static); with a mesh, every device scores its
+    own anchors (`jax.shard_map` over the anchor axis: an anchor's candidates, and its context,
+    stay on one device, so nothing is gathered)."""
     from geoadapt_jax import gcc
 
-    return jax.jit(gcc.score_pairs, static_argnums=(3,))
+    if mesh is None:
+        return jax.jit(gcc.score_candidate_sets, static_argnums=(3,))
+    from jax.sharding import PartitionSpec as P
+
+    from geoadapt_jax.distributed import DATA_AXIS
+
+    def sharded(params, anchors, cands, cfg):
+        def local(p, a, c):
+            return gcc.score_candidate_sets(p, a, c, cfg)
+
+        return jax.shard_map(local, mesh=mesh, in_specs=(P(), P(DATA_AXIS), P(DATA_AXIS)),
+                             out_specs=P(DATA_AXIS))(params, anchors, cands)
+
+    return jax.jit(sharded, static_argnums=(3,))
 
 
-@functools.lru_cache(maxsize=None)
-def _jitted_score_candidate_sets():
-    from geoadapt_jax import gcc
-
-    return jax.jit(gcc.score_candidate_sets, static_argnums=(3,))
-
-
-def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, devices):
-    """score_candidates for GCCConfig.context="anchor": whole anchors (all K candidates) per call."""
+def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, mesh):
+    """score_candidates' default route: whole anchors (all K candidates) per call."""
     from tqdm.auto import tqdm
 
     a_rows, k = idx.shape
+    devices = 1 if mesh is None else mesh.devices.size
     per_call = max(1, chunk // max(k, 1))
     per_call = -(-per_call // devices) * devices
-    fn = _jitted_score_candidate_sets()
+    fn = _jitted_score_candidate_sets(mesh)
     beta = np.empty((a_rows, k), np.float32)
     with tqdm(total=a_rows * k, desc="GCC pairs", unit="pair", disable=not progress) as bar:
         for start in range(0, a_rows, per_call):
@@ -156,19 +167,23 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
       local: [S, N, C] float32, per-point local features of the frozen encoder.
       mask: [S, N] bool, True for real points.
       idx: [A, K] int, candidates of each anchor (from ``retrieve_topk``); rows of xyz.
-      chunk: pairs per call of ``gcc.score_pairs`` (fixed; the last call is padded with copies
-        of the first pair so it compiles once). With ``mesh`` rounded up to a multiple of the
+      chunk: about this many pairs per call: whole anchors, max(1, chunk // K) of them with all
+        their K candidates (fixed; the last call is padded with copies of its first anchor so it
+        compiles once). With ``mesh`` the anchors per call are rounded up to a multiple of the
         device count.
       progress: show a tqdm progress bar.
-      score_fn: replaces ``gcc.score_pairs`` (same signature), e.g. in tests.
-      mesh: optional device mesh; every chunk of pairs is split over its devices and the GCC
+      score_fn: replaces the GCC by a pair scorer with ``gcc.score_pairs``' signature, e.g. in
+        tests; it then gets ``chunk`` independent pairs per call (context "none" only).
+      mesh: optional device mesh; every call's anchors are split over its devices and the GCC
         parameters are replicated (same jitted function, one compilation per mesh).
       anchors: optional [A] int, the xyz row of each idx row (default: row i is anchor i, A = S);
         lets a process score its own anchors against clouds gathered into compact arrays.
 
-    With ``gcc_cfg.context == "anchor"`` every call scores whole anchors (about chunk / K of
-    them, all K candidates each) through ``gcc.score_candidate_sets``, so each pair is scored
-    relative to its anchor's candidate set; ``score_fn`` is then ignored.
+    Every call scores whole anchors through ``gcc.score_candidate_sets``, which does each
+    anchor's share of the work once for its K candidates (with the default configuration), and
+    with ``gcc_cfg.context == "anchor"`` scores each pair relative to its anchor's candidate
+    set; ``score_fn`` is ignored then. With context "none" the betas equal ``gcc.score_pairs``
+    of the A*K pairs (float32 rounding).
 
     Returns:
       beta: [A, K] float32 in (0, 1).
@@ -194,10 +209,10 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
         place, devices = (lambda x: distributed.shard_batch(x, mesh)), mesh.devices.size  # noqa: E731
     else:
         place, devices = jnp.asarray, 1
-    if getattr(gcc_cfg, "context", "none") == "anchor":
+    if score_fn is None or getattr(gcc_cfg, "context", "none") == "anchor":
         return _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
-                                     devices)
-    fn = _jitted_score_pairs() if score_fn is None else score_fn
+                                     mesh)
+    fn = score_fn
     anchors = np.repeat(rows, k)
     cands = idx.reshape(-1)
     total = anchors.size
