@@ -6,7 +6,7 @@ it into benchmarks/results/<topic>.md; this joins them in a fixed order.
 
 import pathlib
 
-ORDER = ["voxel_pad", "data_loading", "synthetic", "train_throughput", "gcc_throughput", "pseudo_labels",
+ORDER = ["voxel_pad", "data_loading", "synthetic", "train_throughput", "gcc_throughput", "gcc_floor", "pseudo_labels",
          "distributed", "index_latency", "demo"]
 HEADER = """# Benchmark results
 
