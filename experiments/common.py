@@ -1,20 +1,44 @@
-"""Shared defaults of every experiment config; each experiment file overrides what differs.
+"""The base of every experiment config; each experiment file overrides what differs.
 
-The numbers follow the paper (Knights et al., RA-L 2023, "Training and Implementation
-Details") where it fixes them: source 80 epochs, lr 1e-3, /10 at 30 and 60; GCC 5 epochs,
-lr 0.01, cosine; re-training 40 epochs, lr 1e-4, /10 at 25; K = 50, alpha_pos = 0.95,
-alpha_neg = 0.2; T_pos = 3 m, T_neg = 20 m. The encoder is a padded-point PointNet++-style
-network (the paper uses a sparse-convolutional one).
+The training, GCC, pseudo-labelling, adaptation and evaluation sections are built from the
+library's one table of defaults (``geoadapt_jax.train.config.DEFAULTS``), which follows the
+paper (Knights et al., RA-L 2023, "Training and Implementation Details") where it fixes a
+number: source 80 epochs, lr 1e-3, /10 at 30 and 60; GCC 5 epochs, lr 0.01, cosine;
+re-training 40 epochs, lr 1e-4, /10 at 25; K = 50, alpha_pos = 0.95, alpha_neg = 0.2;
+T_pos = 3 m, T_neg = 20 m. So every field is listed in a run's config.json with the value its
+stage used, and a default is written in one place only. What is set here on top of that table
+is a choice of these experiments: the paper-scale encoder (a padded-point PointNet++-style
+network; the paper uses a sparse-convolutional one), the preprocessing presets and SGV's
+d_thr = 0.4 m.
 """
 
 from __future__ import annotations
 
 import ml_collections
 
+from geoadapt_jax.train.config import DEFAULTS
+
 
 def dataset(kind: str, root: str, name: str, **args) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict({"kind": kind, "root": root, "name": name, "args": args,
                                       "holdout_runs": [], "generate": None})
+
+
+# Fields whose default is None ("not set"), with the type a command-line override gives them:
+# ml-collections cannot override a None-valued field, so these are typed placeholders.
+_OPTIONAL = {"steps_per_epoch": int, "val_max_queries": int, "max_anchors": int, "candidates": int,
+             "time_window": float}
+
+
+def _section(defaults: dict) -> ml_collections.ConfigDict:
+    d = {}
+    for k, v in defaults.items():
+        if v is None:
+            if k not in _OPTIONAL:
+                raise TypeError(f"experiments.common: default of {k!r} is None but its type is not listed in _OPTIONAL")
+            v = ml_collections.config_dict.placeholder(_OPTIONAL[k])
+        d[k] = v
+    return ml_collections.ConfigDict(d)
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -39,25 +63,10 @@ def base_config() -> ml_collections.ConfigDict:
         target=dict(preset="wild_places", num_points=4096),
     ))
     c.augment = ml_collections.ConfigDict(dict(enabled=True))
-    c.pretrain = ml_collections.ConfigDict(dict(
-        epochs=80, lr=1e-3, decay_epochs=(30, 60), decay_factor=0.1, tuples_per_batch=8, steps_per_epoch=None,
-        margin=0.5, m_p=0.1, m_n=2.0, lambda_n=1.0, num_corr=1024, num_neg=2048, corr_max_dist=0.1,
-        corr_icp=True, corr_icp_dist=0.2, corr_icp_iters=200, seed=0, val_max_queries=None,
-    ))
-    c.gcc = ml_collections.ConfigDict(dict(
-        num_corr=256, d_thr=0.4, num_iters=10, sort=True, scale=True, hidden=(64, 32),
-        epochs=5, lr=0.01, schedule="cosine", pairs_per_anchor=2, max_anchors=None, seed=0,
-    ))
-    # negatives: "listed" (the paper: candidates with beta <= alpha_neg) or "unretrieved" (also
-    # every cloud outside an anchor's top-k); see pseudo_labels.PseudoLabels.to_pair_labels.
-    c.pseudo = ml_collections.ConfigDict(dict(k=50, alpha_pos=0.95, alpha_neg=0.2, pair_chunk=256, negatives="listed"))
-    c.adapt = ml_collections.ConfigDict(dict(
-        epochs=40, lr=1e-4, decay_epochs=(25,), decay_factor=0.1, tuples_per_batch=8, steps_per_epoch=None,
-        margin=0.5, seed=0,
-    ))
-    c.eval = ml_collections.ConfigDict(dict(
-        radius=3.0, sgv=True, sgv_top_k=20, scancontext=True, scancontext_max_range=80.0,
-    ))
+    for name in ("pretrain", "gcc", "pseudo", "adapt", "eval"):
+        c[name] = _section(DEFAULTS[name])
+    # The classifier's own fields (geoadapt_jax.gcc.GCCConfig); d_thr as SGV's evaluations.
+    c.gcc.update(dict(num_corr=256, d_thr=0.4, num_iters=10, sort=True, scale=True, hidden=(64, 32)))
     c.distributed = ml_collections.ConfigDict(dict(
         coordinator_address="", num_processes=1, process_id=0, local_device_ids=(), data_parallel=True,
     ))

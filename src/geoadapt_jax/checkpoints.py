@@ -196,9 +196,11 @@ def load_bundle(path) -> Bundle:
     """Load a bundle folder, a training stage folder or a whole training workdir.
 
     Args:
-      path: a folder written by `save_bundle`; or ``W/checkpoints/<stage>`` of a training run;
-        or a workdir ``W`` (takes checkpoints/adapt, else checkpoints/pretrain, plus
-        checkpoints/gcc when present).
+      path: a folder written by `save_bundle`; or ``W/checkpoints/<stage>`` of a training run
+        (pretrain, adapt or supervised, plus checkpoints/gcc beside it when present); or a
+        workdir ``W`` of ``python -m experiments.run`` or ``geoadapt adapt`` (takes
+        checkpoints/adapt, else checkpoints/pretrain, plus checkpoints/gcc when present). The
+        experiment config at a workdir's root is never read as checkpoint metadata.
 
     Returns:
       Bundle. Raises FileNotFoundError naming the folder and what was looked for.
@@ -206,12 +208,39 @@ def load_bundle(path) -> Bundle:
     path = os.path.abspath(os.fspath(path))
     if not os.path.isdir(path):
         raise FileNotFoundError(f"checkpoint {path}: no such folder (expected a bundle from save_bundle / `geoadapt adapt`, or a training workdir)")
-    if os.path.isfile(os.path.join(path, META_FILE)):
-        meta = read_checkpoint_meta(path)
-        if meta.get("kind") == BUNDLE_KIND:
-            return _load_bundle_dir(path, meta)
+    meta = read_checkpoint_meta(path) if os.path.isfile(os.path.join(path, META_FILE)) else None
+    kind = _folder_kind(path, meta)
+    if kind == "bundle":
+        return _load_bundle_dir(path, meta)
+    if kind == "stage":
+        if meta.get("stage") == "gcc":
+            raise FileNotFoundError(
+                f"checkpoint {path}: a GCC checkpoint holds no place-recognition model; pass its workdir, or "
+                f"checkpoints/pretrain or checkpoints/adapt beside it")
         return _load_stage(path, gcc_dir=os.path.join(os.path.dirname(path), "gcc"))
     return _load_training_run(path)
+
+
+def _folder_kind(path: str, meta: dict | None) -> str:
+    """"bundle", "stage" (a training stage's checkpoint folder) or "workdir", from what the folder holds.
+
+    A folder's ``config.json`` is a checkpoint's metadata only if it says so (a bundle's kind, or a
+    training stage's "stage" / "model" / "preprocess" entries beside orbax step folders); the
+    experiment config a pipeline run writes at its workdir's root is neither, and the workdir's
+    checkpoints/ are read instead.
+    """
+    if meta is not None and meta.get("kind") == BUNDLE_KIND:
+        return "bundle"
+    if meta is not None and "stage" in meta and ("model" in meta or meta.get("stage") == "gcc"):
+        return "stage"
+    if os.path.isdir(os.path.join(path, "checkpoints")):
+        return "workdir"
+    if meta is not None:
+        raise FileNotFoundError(
+            f"checkpoint {path}: its {META_FILE} is neither a bundle's (kind {BUNDLE_KIND!r}) nor a training "
+            f"checkpoint's (a 'stage' and a 'model' entry); it has keys {sorted(meta)[:8]}, and there is no "
+            f"checkpoints/ folder beside it")
+    return "workdir"
 
 
 def _expected_preprocessing(dataset_or_cfg) -> tuple[PreprocessConfig | None, str]:

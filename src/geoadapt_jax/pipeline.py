@@ -131,18 +131,30 @@ def _holdout_split(ds, holdout_runs: Sequence[int]):
 
 # ----------------------------------------------------------------------------- stage configs
 def stage_config(config, domain: str):
-    """The view of the experiment config the training stages read: model, preprocess (of the
-    domain: "source" or "target"), augment, pretrain, gcc, adapt."""
+    """The experiment config as a training stage reads it: every section, with ``preprocess``
+    narrowed to the domain's ("source" or "target")."""
     import ml_collections
 
-    cd = ml_collections.ConfigDict()
-    cd.model = config.model
+    cd = ml_collections.ConfigDict(config.to_dict())
     cd.preprocess = config.preprocess[domain]
-    cd.augment = config.augment
-    cd.pretrain = config.pretrain
-    cd.gcc = config.gcc
-    cd.adapt = config.adapt
     return cd
+
+
+def resolved_sections(config) -> dict:
+    """Every section of the experiment config as its stage reads it (defaults filled in):
+    {"pretrain", "gcc" (training fields and the GCCConfig), "pseudo", "adapt", "eval",
+    "model", "preprocess": {"source", "target"}, "augment"}."""
+    from geoadapt_jax.train import config as tc
+    from geoadapt_jax.train.gcc_stage import gcc_config_of
+
+    model_cfg, pre, gcc_cfg = _configs(config)
+    aug = tc.augment_config_of(config)
+    out = {name: tc.resolve(config, name) for name in ("pretrain", "pseudo", "adapt", "eval")}
+    out["gcc"] = {**gcc_config_of(stage_config(config, "source"))[1], **dataclasses.asdict(gcc_cfg)}
+    out["model"] = model_cfg.to_dict()
+    out["preprocess"] = {d: dataclasses.asdict(c) for d, c in pre.items()}
+    out["augment"] = None if aug is None else dataclasses.asdict(aug)
+    return out
 
 
 def _configs(config):
@@ -191,7 +203,9 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
 
     if run.done("pretrain"):
         return load_params(run.params_path("pretrain"))
-    _say(f"stage pretrain: {len(source_train)} source scans, {config.pretrain.epochs} epochs")
+    from geoadapt_jax.train.config import resolve
+
+    _say(f"stage pretrain: {len(source_train)} source scans, {resolve(config, 'pretrain')['epochs']} epochs")
     t0 = time.perf_counter()
     # Host copies: the training steps donate their state, so device buffers handed to a later
     # stage could be consumed by it.
@@ -202,7 +216,9 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     vp = run.workdir / "pretrain_val.json"
     if vp.is_file():
         val = json.loads(vp.read_text())
-    run.mark("pretrain", time.perf_counter() - t0, validation=val)
+    run.mark("pretrain", time.perf_counter() - t0, validation=val,
+             config={k: resolved_sections(config)[k] for k in ("pretrain", "model", "augment")},
+             preprocess=resolved_sections(config)["preprocess"]["source"])
     if val:
         _say("  source validation (held-out run, 3 m): untrained R@1 {:.1f}  ->  trained R@1 {:.1f}".format(
             val.get("untrained", {}).get("R@1", float("nan")), val.get("trained", {}).get("R@1", float("nan"))))
@@ -223,7 +239,8 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
     vp = run.workdir / "gcc_val.json"
     if vp.is_file():
         val = json.loads(vp.read_text())
-    run.mark("gcc", time.perf_counter() - t0, validation=val)
+    run.mark("gcc", time.perf_counter() - t0, validation=val, config={"gcc": resolved_sections(config)["gcc"]},
+             candidates=val.get("candidates"))
     return gcc_params
 
 
@@ -242,17 +259,19 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     out = run.workdir / "pseudo_labels.npz"
     if run.done("pseudo_label") and out.is_file():
         return pl.PseudoLabels.load(out)
-    p = config.pseudo
-    _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p.k} candidates each")
+    from geoadapt_jax.train.config import resolve
+
+    p = resolve(config, "pseudo")
+    _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p['k']} candidates each")
     t0 = time.perf_counter()
     emb = embed_clouds(model_params, model_cfg, target_view, np.arange(len(target_view)), pre_cfg,
                        batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
     if jax.process_count() > 1:
         # Each process scores its own anchors and writes a part; process 0 merges them.
         distributed.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
-                                       str(run.workdir), k=int(p.k), alpha_pos=float(p.alpha_pos),
-                                       alpha_neg=float(p.alpha_neg), mesh=distributed.local_mesh(),
-                                       pair_chunk=int(p.pair_chunk))
+                                       str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
+                                       alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
+                                       pair_chunk=int(p["pair_chunk"]))
         distributed.sync("pseudo_label_parts")
         if distributed.is_main_process():
             distributed.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
@@ -260,11 +279,11 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
         labels = pl.PseudoLabels.load(out)
     else:
         labels = pl.generate_pseudo_labels(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params,
-                                           gcc_cfg, k=int(p.k), alpha_pos=float(p.alpha_pos),
-                                           alpha_neg=float(p.alpha_neg), pair_chunk=int(p.pair_chunk),
+                                           gcc_cfg, k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
+                                           alpha_neg=float(p["alpha_neg"]), pair_chunk=int(p["pair_chunk"]),
                                            progress=True, mesh=mesh)
         labels.save(out)
-    run.mark("pseudo_label", time.perf_counter() - t0)
+    run.mark("pseudo_label", time.perf_counter() - t0, config={"pseudo": {k: p[k] for k in p}})
     return labels
 
 
@@ -274,68 +293,193 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
 
     if run.done(name):
         return load_params(run.params_path(name))
-    _say(f"stage {name}: re-training on {len(target_view)} target clouds, {config.adapt.epochs} epochs")
+    from geoadapt_jax.train.config import resolve
+
+    _say(f"stage {name}: re-training on {len(target_view)} target clouds, {resolve(config, 'adapt')['epochs']} epochs")
     t0 = time.perf_counter()
     params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
                                     str(run.workdir), name=name, mesh=mesh))
     save_params(run.params_path(name), params)
-    run.mark(name, time.perf_counter() - t0)
+    run.mark(name, time.perf_counter() - t0, config={"adapt": resolved_sections(config)["adapt"]})
     return params
 
 
 # ------------------------------------------------------------------------------- evaluation
-def _eval_rows(target):
-    """(rows to embed, query mask over them, run ids, positions) of the target's evaluation."""
-    q = np.zeros(len(target), bool)
-    q[target.split("query")] = True
-    rows = np.arange(len(target))
-    return rows, q, np.asarray(target.sequence), target.positions()
+@dataclasses.dataclass(frozen=True)
+class EvalProtocol:
+    """What the evaluate stage measures on a target, chosen once from its runs and splits.
+
+    kind: "inter_sequence" (queries of one run against the database clouds of another, every
+      ordered pair of runs; Wild-Places test regions, NCLT's and ALITA's query / database splits)
+      or "intra_sequence" (one run: LoGG3D-Net's protocol, a query against every scan at least
+      ``time_window`` seconds older).
+    rows: [R] target indices evaluated; per row: positions [R, 3] m, run_ids [R], times [R] s,
+      query [R] bool, database [R] bool.
+    radius: a retrieval is correct within it (m); t_pos / t_neg: precision-recall thresholds (m);
+    time_window: seconds (intra-sequence only).
+    """
+
+    kind: str
+    rows: np.ndarray
+    positions: np.ndarray
+    run_ids: np.ndarray
+    times: np.ndarray
+    query: np.ndarray
+    database: np.ndarray
+    radius: float
+    t_pos: float
+    t_neg: float
+    time_window: float
+
+    def separated(self, i, j) -> np.ndarray:
+        """Row pairs that may be a query and its match: other runs (inter-sequence), or at least
+        time_window seconds apart (intra-sequence)."""
+        if self.kind == "inter_sequence":
+            return self.run_ids[i] != self.run_ids[j]
+        return np.abs(self.times[i] - self.times[j]) >= self.time_window
+
+    def describe(self, sgv_top_k: int) -> str:
+        r = f"{self.radius:g}"
+        if self.kind == "intra_sequence":
+            return (
+                f"Intra-sequence (LoGG3D-Net's protocol; the target has a single run): a query counts only with at "
+                f"least {self.time_window:g} s of the run before it, and its database is every scan at least "
+                f"{self.time_window:g} s older; it is a revisit if that database holds a scan within {r} m. R@N: of "
+                f"the revisit queries, those with a scan within {r} m among their top N (R@1% uses the top "
+                f"max(round(S/100), 1) of the S scans). F1-max over 1000 thresholds on the top-1 distance: true "
+                f"positive within {self.t_pos:g} m, false positive beyond {self.t_neg:g} m, in between ignored. SGV "
+                f"re-ranks the top {sgv_top_k} by v^T M v / N.")
+        db_all = bool(self.database.all())
+        db = "all of run i" if db_all else "run i's clouds of the database split"
+        q = "run j's clouds inside the test regions" if db_all else "run j's clouds of the query split"
+        return (
+            f"Inter-sequence: every ordered pair of runs (i, j), i != j, that has database and query clouds; "
+            f"queries are {q}, the database is {db}; a query is correct if a retrieved database cloud lies within "
+            f"{r} m; R@1% uses the top max(round(N_db/100), 1). Recalls are averaged over run pairs. SGV re-ranks "
+            f"the top {sgv_top_k} by v^T M v / N.")
 
 
-def _pair_distances(desc, pos, run_ids, query_mask, t_pos, t_neg, rng, max_pairs=20000):
-    """L2 descriptor distances of ground-truth positive and negative pairs across runs (Fig. 2)."""
+def eval_protocol(target, config) -> EvalProtocol:
+    """The evaluation protocol of a labelled target (``config.eval``; see ``train.config``).
+
+    Raises ValueError, before any work, when the target has nothing to evaluate: no query or
+    no database cloud, or an inter-sequence protocol asked of a single run.
+    """
+    from geoadapt_jax.train.config import resolve
+
+    e = resolve(config, "eval")
+    kind = e["protocol"]
+    if kind not in ("auto", "inter_sequence", "intra_sequence"):
+        raise ValueError(f"eval.protocol must be 'auto', 'inter_sequence' or 'intra_sequence', got {kind!r}")
+    seq = np.asarray(target.sequence)
+    if kind == "auto":
+        kind = "intra_sequence" if len(np.unique(seq)) == 1 else "inter_sequence"
+    splits = target.splits
+    name = getattr(target, "name", "target")
+    if kind == "inter_sequence":
+        q = np.asarray(splits.get("query", np.zeros(0, np.int64)), np.int64)
+        db = np.asarray(splits.get("database", np.arange(len(target))), np.int64)
+        rows = np.union1d(q, db)
+        query, database = np.isin(rows, q), np.isin(rows, db)
+        if not query.any():
+            raise ValueError(
+                f"evaluate: target {name!r} has no query clouds (split 'query' is empty or missing; "
+                f"splits: { {k: len(v) for k, v in splits.items()} }). Wild-Places needs its test regions "
+                f"(ROOT/<Env>/test_regions.json or the dataset's test_regions argument); NCLT and ALITA name "
+                f"their query runs. A single-run target takes --config.eval.protocol=intra_sequence.")
+        if len(np.unique(seq[rows])) < 2:
+            raise ValueError(f"evaluate: the inter-sequence protocol needs two runs, target {name!r} has one "
+                             f"(use --config.eval.protocol=intra_sequence or auto)")
+    else:
+        rows = np.arange(len(target))
+        query = database = np.ones(rows.size, bool)
+    tw = e["time_window"]
+    if tw is None:
+        tw = float((getattr(target, "meta", None) or {}).get("time_window") or 30.0)
+    times = np.asarray(target.timestamps, np.float64)[rows]
+    if kind == "intra_sequence":
+        if len(np.unique(seq)) > 1:
+            raise ValueError(f"evaluate: the intra-sequence protocol reads one run, target {name!r} has "
+                             f"{len(np.unique(seq))} (use eval.protocol=inter_sequence or auto)")
+        query = times - times.min() >= float(tw)
+        if not query.any():
+            raise ValueError(f"evaluate: target {name!r} spans {np.ptp(times):.1f} s, less than the "
+                             f"intra-sequence time window of {float(tw):g} s: no scan can be a query")
+    return EvalProtocol(kind, rows, target.positions()[rows], seq[rows], times, query, database,
+                        float(e["radius"]), float(e["t_pos"]), float(e["t_neg"]), float(tw))
+
+
+def _pair_distances(desc, proto: EvalProtocol, rng, max_pairs=20000):
+    """L2 descriptor distances of ground-truth positive and negative pairs (Fig. 2): positives
+    within t_pos, negatives beyond t_neg, both separated as the protocol's queries and matches."""
     from scipy.spatial import cKDTree
 
-    qi = np.flatnonzero(query_mask)
+    pos = proto.positions
+    qi = np.flatnonzero(proto.query)
     tree = cKDTree(pos[:, :2])
     pos_pairs = []
     for i in qi:
-        for j in tree.query_ball_point(pos[i, :2], t_pos):
-            if run_ids[j] != run_ids[i]:
+        for j in tree.query_ball_point(pos[i, :2], proto.t_pos):
+            if proto.separated(i, j):
                 pos_pairs.append((i, j))
     pos_pairs = np.asarray(pos_pairs, np.int64).reshape(-1, 2)
     if len(pos_pairs) > max_pairs:
         pos_pairs = pos_pairs[rng.choice(len(pos_pairs), max_pairs, replace=False)]
     a = rng.choice(qi, size=max(len(pos_pairs), 1) * 2)
     b = rng.integers(0, len(pos), size=a.size)
-    far = np.linalg.norm(pos[a, :2] - pos[b, :2], axis=1) >= t_neg
+    far = np.linalg.norm(pos[a, :2] - pos[b, :2], axis=1) >= proto.t_neg
     neg_pairs = np.stack([a[far], b[far]], 1)[: max(len(pos_pairs), 1)]
     d = lambda pp: np.linalg.norm(desc[pp[:, 0]] - desc[pp[:, 1]], axis=1) if len(pp) else np.zeros(0)  # noqa: E731
     return d(pos_pairs), d(neg_pairs)
 
 
-def _top1_pr(desc, pos, run_ids, query_mask, t_pos, t_neg):
-    """Precision-recall of top-1 retrieval over every ordered run pair (queries pooled)."""
+def _top1_pr(desc, proto: EvalProtocol):
+    """Precision-recall of top-1 retrieval over every ordered (database run, query run) pair,
+    queries pooled (inter-sequence)."""
     from geoadapt_jax.eval import retrieval_precision_recall, topk_neighbours
 
     d1, g1, rev = [], [], []
+    pos, run_ids = proto.positions, proto.run_ids
     runs = np.unique(run_ids)
     for i in runs:
-        db = np.flatnonzero(run_ids == i)
+        db = np.flatnonzero((run_ids == i) & proto.database)
+        if not db.size:
+            continue
         for j in runs:
             if i == j:
                 continue
-            q = np.flatnonzero((run_ids == j) & query_mask)
+            q = np.flatnonzero((run_ids == j) & proto.query)
             if not q.size:
                 continue
             idx, dist = topk_neighbours(desc[q], desc[db], 1)
             geo = np.linalg.norm(pos[q, None, :2] - pos[None, db, :2], axis=-1)
             d1.append(dist[:, 0])
             g1.append(geo[np.arange(q.size), idx[:, 0]])
-            rev.append(geo.min(axis=1) <= t_pos)
-    curve = retrieval_precision_recall(np.concatenate(d1), np.concatenate(g1), np.concatenate(rev), t_pos=t_pos,
-                                       t_neg=t_neg)
-    return curve
+            rev.append(geo.min(axis=1) <= proto.t_pos)
+    return retrieval_precision_recall(np.concatenate(d1), np.concatenate(g1), np.concatenate(rev), t_pos=proto.t_pos,
+                                      t_neg=proto.t_neg)
+
+
+def _finite_distance(d) -> np.ndarray:
+    """Top-1 distances with empty slots (inf) put just beyond the largest finite one."""
+    d = np.asarray(d, np.float64)
+    fin = np.isfinite(d)
+    return np.where(fin, d, (d[fin].max() + 1.0) if fin.any() else 1.0)
+
+
+def _evaluate(proto: EvalProtocol, desc=None, inter_rank=None, intra_rank=None) -> dict:
+    """One method on the protocol: {"R@1", "R@5", "R@1%", ["F1max"], "curve" (intra only)}."""
+    from geoadapt_jax import eval as ev
+
+    if proto.kind == "inter_sequence":
+        r = ev.evaluate_inter_sequence(desc, proto.positions, proto.run_ids, proto.query, radius=proto.radius,
+                                       rank_fn=inter_rank, database_mask=None if proto.database.all() else proto.database)
+        return {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
+    r = ev.evaluate_intra_sequence(desc, proto.positions, proto.times, time_window=proto.time_window,
+                                   revisit_radius=proto.radius, t_neg=proto.t_neg, rank_fn=intra_rank)
+    out = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%", "F1max")}
+    out["num_queries"], out["num_revisits"] = int(r["num_queries"]), int(r["num_revisits"])
+    return {**out, "curve": r["curve"]}
 
 
 def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pre_cfg, gcc_params, gcc_cfg,
@@ -345,101 +489,115 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     from geoadapt_jax import pseudo_labels as pl
     from geoadapt_jax import report
     from geoadapt_jax.embedding import embed_clouds
+    from geoadapt_jax.train.config import resolve
 
     t0 = time.perf_counter()
-    e = config.eval
-    radius = float(e.radius)
-    rows, qmask, run_ids, pos = _eval_rows(target)
-    _say(f"stage evaluate: {len(rows)} target clouds, {int(qmask.sum())} in test regions, "
-         f"{len(np.unique(run_ids))} runs, inter-sequence protocol at {radius:g} m")
-    methods, details = {}, {}
+    e = resolve(config, "eval")
+    proto = eval_protocol(target, config)
+    rows, pos = proto.rows, proto.positions
+    what = (f"inter-sequence protocol at {proto.radius:g} m" if proto.kind == "inter_sequence" else
+            f"intra-sequence protocol (one run) at {proto.radius:g} m, {proto.time_window:g} s window")
+    _say(f"stage evaluate: {len(rows)} target clouds, {int(proto.query.sum())} "
+         f"{'in test regions' if proto.database.all() else 'queries'}, {len(np.unique(proto.run_ids))} runs, {what}")
+    methods, curves = {}, {}
+
+    def record(name, r):
+        c = r.pop("curve", None)
+        methods[name] = r
+        if c is not None:
+            curves[name] = (c.precision, c.recall)
+        _say(f"  {name:16s} R@1 {r['R@1']:6.2f}  R@5 {r['R@5']:6.2f}  R@1% {r['R@1%']:6.2f}"
+             + (f"  F1max {r['F1max']:.3f}" if "F1max" in r else ""))
+
     emb = {}
     for name, params in methods_params.items():
         emb[name] = embed_clouds(params, model_cfg, target, rows, pre_cfg, batch_size=int(config.embed_batch),
                                  seed=int(config.seed), with_local=name == "source_only", keep_clouds=name == "source_only",
                                  desc=f"embed {name}")
-        r = ev.evaluate_inter_sequence(emb[name]["global"], pos, run_ids, qmask, radius=radius)
-        methods[name] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
-        details[name] = r
-        _say(f"  {name:16s} R@1 {methods[name]['R@1']:6.2f}  R@5 {methods[name]['R@5']:6.2f}  R@1% {methods[name]['R@1%']:6.2f}")
+        record(name, _evaluate(proto, desc=emb[name]["global"]))
 
     # SGV re-ranking of the top-k by the SGV score; local features come from the source local
     # decoder, which adaptation leaves untouched, so both re-rankings use the same features.
-    if e.sgv and "source_only" in emb:
+    k_sgv = int(e["sgv_top_k"])
+    if e["sgv"] and "source_only" in emb:
         src = emb["source_only"]
+        sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(gcc_cfg.num_iters), num_corr=int(gcc_cfg.num_corr))
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
             desc = emb[name]["global"]
 
-            def rank_fn(q_rows, db_rows, depth, desc=desc):
-                idx, _ = ev.topk_neighbours(desc[q_rows], desc[db_rows], max(depth, int(e.sgv_top_k)))
+            def inter_rank(q_rows, db_rows, depth, desc=desc):
+                idx, _ = ev.topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k_sgv))
                 rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
-                                   src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows],
-                                   k=int(e.sgv_top_k), d_thr=float(gcc_cfg.d_thr), num_iters=int(gcc_cfg.num_iters),
-                                   num_corr=int(gcc_cfg.num_corr))
+                                   src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
                 return rr.rankings[:, :depth]
 
-            r = ev.evaluate_inter_sequence(desc, pos, run_ids, qmask, radius=radius, rank_fn=rank_fn)
-            methods[f"{name}_sgv"] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
-            _say(f"  {name + '_sgv':16s} R@1 {methods[name + '_sgv']['R@1']:6.2f}  R@5 {methods[name + '_sgv']['R@5']:6.2f}"
-                 f"  R@1% {methods[name + '_sgv']['R@1%']:6.2f}")
+            def intra_rank(q_rows, db_valid, depth, desc=desc):
+                idx, _ = ev.topk_neighbours(desc[q_rows], desc, max(depth, k_sgv), db_valid=db_valid)
+                rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+                                   src["xyz"], src["local"], src["mask"], **sgv)
+                return rr.rankings[:, :depth], _finite_distance(-rr.scores[:, 0])
 
-    if e.scancontext:
+            record(f"{name}_sgv", _evaluate(proto, desc, inter_rank=inter_rank, intra_rank=intra_rank))
+
+    if e["scancontext"]:
         sc = ev.scancontext
-        sc_cfg = sc.ScanContextConfig(max_range=float(e.scancontext_max_range))
+        sc_cfg = sc.ScanContextConfig(max_range=float(e["scancontext_max_range"]))
         scs = sc.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
 
-        def sc_rank(q_rows, db_rows, depth):
+        def sc_inter(q_rows, db_rows, depth):
             m = sc.retrieve(scs[q_rows], scs[db_rows], sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates))
             return np.asarray(m.idx)[:, :depth]
 
-        r = ev.evaluate_inter_sequence(scs.reshape(len(scs), -1), pos, run_ids, qmask, radius=radius, rank_fn=sc_rank)
-        methods["scancontext"] = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
-        _say(f"  {'scancontext':16s} R@1 {methods['scancontext']['R@1']:6.2f}  R@5 {methods['scancontext']['R@5']:6.2f}"
-             f"  R@1% {methods['scancontext']['R@1%']:6.2f}")
+        def sc_intra(q_rows, db_valid, depth):
+            m = sc.retrieve(scs[q_rows], scs, sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates),
+                            db_valid=db_valid)
+            return np.asarray(m.idx)[:, :depth], _finite_distance(np.asarray(m.dist)[:, 0])
+
+        record("scancontext", _evaluate(proto, scs.reshape(len(scs), -1), inter_rank=sc_inter, intra_rank=sc_intra))
 
     # Pseudo-label quality against ground truth: a diagnostic, reported only.
     stats = None
-    extras: dict = {"protocol": (
-        f"Inter-sequence (Wild-Places protocol): every ordered pair of runs (i, j), i != j; queries are run j's "
-        f"clouds inside the test regions, the database is all of run i; a query is correct if a retrieved "
-        f"database cloud lies within {radius:g} m; R@1% uses the top max(round(N_db/100), 1). Recalls are "
-        f"averaged over run pairs. SGV re-ranks the top {int(e.sgv_top_k)} by v^T M v / N.")}
+    extras: dict = {"protocol": proto.describe(k_sgv)}
     if labels is not None:
         train = target.subset("train")
-        stats = pl.statistics(labels, train.positions(), t_pos=3.0, t_neg=20.0)
+        stats = pl.statistics(labels, train.positions(), t_pos=proto.t_pos, t_neg=proto.t_neg)
         tpos = train.positions()
         anc, slot = np.nonzero(np.asarray(labels.positive))
         cand = np.asarray(labels.candidates)[anc, slot]
         extras["pseudo_label_distances"] = np.linalg.norm(tpos[anc, :2] - tpos[cand, :2], axis=1)
-        extras["t_pos"] = 3.0
+        extras["t_pos"] = proto.t_pos
     if notes:
         extras["notes"] = "\n".join(notes)
-    rng = np.random.default_rng(0)
     if "source_only" in emb and "geoadapt" in emb:
         extras["histograms"] = {
-            "before": _pair_distances(emb["source_only"]["global"], pos, run_ids, qmask, 3.0, 20.0, rng),
-            "after": _pair_distances(emb["geoadapt"]["global"], pos, run_ids, qmask, 3.0, 20.0, np.random.default_rng(0)),
+            "before": _pair_distances(emb["source_only"]["global"], proto, np.random.default_rng(0)),
+            "after": _pair_distances(emb["geoadapt"]["global"], proto, np.random.default_rng(0)),
         }
-    curves = {}
     for name in emb:
-        c = _top1_pr(emb[name]["global"], pos, run_ids, qmask, 3.0, 20.0)
-        curves[name] = (c.precision, c.recall)
-        methods[name]["F1max"] = float(ev.f1_max(c)[0])
-    extras["pr_curves"] = curves
+        if proto.kind == "inter_sequence":
+            c = _top1_pr(emb[name]["global"], proto)
+            curves[name] = (c.precision, c.recall)
+            methods[name]["F1max"] = float(ev.f1_max(c)[0])
+    extras["pr_curves"] = {name: curves[name] for name in emb if name in curves}
     if "source_only" in emb:
-        extras["pairs"] = _example_pairs(emb["source_only"], pos, run_ids, gcc_params, gcc_cfg, k=int(config.pseudo.k))
+        extras["pairs"] = _example_pairs(emb["source_only"], proto, gcc_params, gcc_cfg,
+                                         k=int(resolve(config, "pseudo")["k"]))
     ablation_path = run.workdir / "ablation.json"
     if ablation_path.is_file():
         extras["ablation"] = json.loads(ablation_path.read_text())
 
-    run.mark("evaluate", time.perf_counter() - t0)
+    run.mark("evaluate", time.perf_counter() - t0, config={"eval": e}, protocol=proto.kind)
     results = {
         "experiment": config.experiment,
         "source": config.source.name,
         "target": config.target.name,
+        "protocol": {"kind": proto.kind, "radius_m": proto.radius, "queries": int(proto.query.sum()),
+                     "clouds": int(len(rows)), "runs": int(len(np.unique(proto.run_ids))),
+                     "time_window_s": proto.time_window if proto.kind == "intra_sequence" else None},
         "methods": methods,
         "pseudo_labels": stats,
         "timings_s": run.timings(),
+        "config": resolved_sections(config),
     }
     paths = report.write_report(run.workdir, results, extras)
     return results, paths
@@ -478,15 +636,17 @@ def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mas
             "valid": np.asarray(cm), "beta": float(beta)}
 
 
-def _example_pairs(emb, pos, run_ids, gcc_params, gcc_cfg, k: int = 50) -> dict:
-    """One positive and one negative target pair (across runs) with their correspondences and
-    inlier probabilities, for the report's GCC figure (k: context size for context="anchor")."""
+def _example_pairs(emb, proto: EvalProtocol, gcc_params, gcc_cfg, k: int = 50) -> dict:
+    """One positive and one negative target pair (across runs, or far apart in time for one run)
+    with their correspondences and inlier probabilities, for the report's GCC figure (k: context
+    size for context="anchor")."""
+    pos = proto.positions
     rng = np.random.default_rng(0)
     probe = rng.choice(len(pos), size=min(len(pos), 400), replace=False)
     d = np.linalg.norm(pos[probe, None, :2] - pos[None, :, :2], axis=-1)
-    diff_run = run_ids[probe, None] != run_ids[None, :]
+    apart = proto.separated(probe[:, None], np.arange(len(pos))[None, :])
     out = {}
-    for title, ok in (("positive pair", (d <= 1.5) & diff_run), ("negative pair", (d >= 50.0) & diff_run)):
+    for title, ok in (("positive pair", (d <= 1.5) & apart), ("negative pair", (d >= 50.0) & apart)):
         cand = np.argwhere(ok)
         if not len(cand):
             continue
@@ -516,6 +676,7 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     when ``evaluate`` is not among the stages)."""
     from geoadapt_jax import distributed
     from geoadapt_jax.data.mining import mine_pairs
+    from geoadapt_jax.train.config import resolve
 
     stages = list(stages or [s.strip() for s in str(config.stages).split(",") if s.strip()])
     unknown = sorted(set(stages) - set(ALL_STAGES))
@@ -540,8 +701,14 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     _say(f"source {config.source.name}: {len(source_train)} training scans"
          f"{'' if source_val is None else f', {len(source_val)} validation scans'}; "
          f"target {config.target.name}: {len(target_view)} unlabelled training clouds, {len(target)} in all")
-
     want = set(stages)
+    if "evaluate" in want:
+        proto = eval_protocol(target, config)  # a target with nothing to evaluate stops here
+        _say(f"target evaluation: {proto.kind.replace('_', '-')} protocol, {int(proto.query.sum())} queries over "
+             f"{len(np.unique(proto.run_ids))} run(s)")
+    if len(target_view) < 2:
+        raise ValueError(f"target {config.target.name!r}: {len(target_view)} training clouds (split 'train'); "
+                         f"pseudo-labelling needs at least 2")
     need_pre = want & {"pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate"}
     params = pretrain_stage(config, run, source_train, source_val, mesh) if need_pre else None
     gcc_params = None
@@ -557,19 +724,22 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     methods = {"source_only": params} if "evaluate" in want else {}
     notes = []
     if want & {"adapt"} or ("evaluate" in want and run.done("adapt")):
-        pair_labels = labels.to_pair_labels(len(target_view), negatives=str(config.pseudo.get("negatives", "listed")))
+        pair_labels = labels.to_pair_labels(len(target_view), negatives=str(resolve(config, "pseudo")["negatives"]))
         usable = int(np.sum(~np.asarray(labels.excluded)))
-        if usable < int(config.adapt.tuples_per_batch):
+        tuples = int(resolve(config, "adapt")["tuples_per_batch"])
+        if usable < tuples:
             msg = (f"adaptation skipped: only {usable} target anchors have both a pseudo-positive "
                    f"(beta >= {labels.alpha_pos}) and a pseudo-negative (beta <= {labels.alpha_neg}), fewer than one "
-                   f"batch of {int(config.adapt.tuples_per_batch)}; 'geoadapt' below is the source model")
+                   f"batch of {tuples}; 'geoadapt' below is the source model")
             _say("  WARNING " + msg)
             notes.append(msg)
             methods["geoadapt"] = params
         else:
             methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh)
     if "supervised" in want or ("evaluate" in want and run.done("supervised")):
-        gt = mine_pairs(target_train.positions(), 3.0, 20.0)
+        # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
+        pr = resolve(config, "pretrain")
+        gt = mine_pairs(target_train.positions(), float(pr["pos_radius"]), float(pr["neg_radius"]))
         methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh)
     results = None
     if "evaluate" in want:

@@ -72,14 +72,19 @@ def average_results(results) -> dict:
 
 
 def evaluate_inter_sequence(desc, positions, run_ids, query_mask, *, environment_ids=None, radius: float = 3.0,
-                            ns=(1, 5), rank_fn=None, chunk: int = 1024) -> dict:
-    """Wild-Places inter-sequence evaluation.
+                            ns=(1, 5), rank_fn=None, chunk: int = 1024, database_mask=None) -> dict:
+    """Inter-sequence evaluation over ordered run pairs (Wild-Places; NCLT and ALITA through
+    ``database_mask``).
 
     Args:
       desc: [S, D] float, descriptors of every cloud of every run.
       positions: [S, 2|3] float, positions in one world frame per environment (metres).
       run_ids: [S] int or str, run of each cloud.
       query_mask: [S] bool, the cloud lies in a test region (a query candidate).
+      database_mask: optional [S] bool, the cloud belongs to the database split; a run pair's
+        database is the database clouds of run i (default: every cloud, as Wild-Places). With
+        NCLT's or ALITA's splits (database runs and query runs) this is their query / database
+        protocol, averaged over (database run, query run) pairs.
       environment_ids: optional [S], environment of each cloud (runs are only paired within an
         environment); default: one environment.
       radius: true-match radius (3 m).
@@ -96,16 +101,20 @@ def evaluate_inter_sequence(desc, positions, run_ids, query_mask, *, environment
     pos = np.asarray(positions, np.float64)
     runs = np.asarray(run_ids)
     qmask = np.asarray(query_mask, bool)
+    dbmask = np.ones(runs.shape[0], bool) if database_mask is None else np.asarray(database_mask, bool)
     envs = np.zeros(runs.shape[0], np.int64) if environment_ids is None else np.asarray(environment_ids)
-    if not (pos.shape[0] == runs.shape[0] == qmask.shape[0] == envs.shape[0]):
+    if not (pos.shape[0] == runs.shape[0] == qmask.shape[0] == envs.shape[0] == dbmask.shape[0]):
         raise ValueError(f"evaluate_inter_sequence: per-cloud arrays differ in length: positions {pos.shape[0]},"
-                         f" run_ids {runs.shape[0]}, query_mask {qmask.shape[0]}, environment_ids {envs.shape[0]}")
+                         f" run_ids {runs.shape[0]}, query_mask {qmask.shape[0]}, environment_ids {envs.shape[0]},"
+                         f" database_mask {dbmask.shape[0]}")
     pairs, per_env = {}, {}
     for env in np.unique(envs):
         env_runs = np.unique(runs[envs == env])
         env_results = []
         for i in env_runs:  # database run
-            db_rows = np.flatnonzero((envs == env) & (runs == i))
+            db_rows = np.flatnonzero((envs == env) & (runs == i) & dbmask)
+            if db_rows.size == 0:
+                continue
             for j in env_runs:  # query run
                 if i == j:
                     continue
@@ -130,50 +139,73 @@ def evaluate_inter_sequence(desc, positions, run_ids, query_mask, *, environment
 
 
 def evaluate_intra_sequence(desc, positions, timestamps, *, time_window: float = 30.0, revisit_radius: float = 3.0,
-                            t_neg: float = 20.0, num_thresholds: int = 1000, chunk: int = 1024) -> dict:
+                            t_neg: float = 20.0, num_thresholds: int = 1000, chunk: int = 1024, ns=(1, 5),
+                            rank_fn=None) -> dict:
     """LoGG3D-Net intra-sequence evaluation of one sequence.
 
     Args:
-      desc: [S, D] float descriptors; positions: [S, 2|3] float metres; timestamps: [S] float
-        seconds (any order; scans are taken in time order).
+      desc: [S, D] float descriptors (may be None with ``rank_fn``); positions: [S, 2|3] float
+        metres; timestamps: [S] float seconds (any order).
       time_window: seconds of exclusion (KITTI 30, MulRan 90).
       revisit_radius: a revisit / true positive within this distance (3 m, inclusive).
       t_neg: a false positive beyond this distance (20 m); between the two: ignored.
-      num_thresholds: thresholds on the top-1 descriptor distance for F1-max.
+      num_thresholds: thresholds on the top-1 distance for F1-max.
+      ns: the N of Recall@N reported besides R@1 (and 1%: the top max(round(S/100), 1)).
+      rank_fn: optional ``rank_fn(query_rows, db_valid, depth) -> (rankings [Q, depth] int,
+        top1_distance [Q] float)`` for a method that is not L2 on ``desc`` (re-ranking,
+        ScanContext): rankings index all S scans best first (-1 empty), ``db_valid`` is the
+        ``recall.topk_neighbours`` argument restricting each query to its database, and the
+        distance (lower is more confident) is what the precision-recall thresholds sweep.
 
     Returns:
       {"F1max", "threshold", "R@1" (percent of revisit queries whose top-1 lies within
-      revisit_radius), "num_queries", "num_revisits", "curve": PRCurve}.
+      revisit_radius), "R@<n>" for n in ns and "R@1%" (a revisit query counts if one of its
+      top n lies within revisit_radius), "num_queries", "num_revisits", "curve": PRCurve}.
     """
-    d = np.asarray(desc, np.float64)
     pos = np.asarray(positions, np.float64)
     t = np.asarray(timestamps, np.float64)
-    if not (d.shape[0] == pos.shape[0] == t.shape[0]):
-        raise ValueError(f"evaluate_intra_sequence: lengths differ: desc {d.shape[0]}, positions {pos.shape[0]},"
-                         f" timestamps {t.shape[0]}")
-    qrows = np.flatnonzero(t - t.min() >= time_window)
+    d = None if desc is None else np.asarray(desc, np.float64)
+    if (d is not None and d.shape[0] != pos.shape[0]) or pos.shape[0] != t.shape[0]:
+        raise ValueError(f"evaluate_intra_sequence: lengths differ: desc {None if d is None else d.shape[0]}, "
+                         f"positions {pos.shape[0]}, timestamps {t.shape[0]}")
+    if d is None and rank_fn is None:
+        raise ValueError("evaluate_intra_sequence: pass descriptors or a rank_fn")
+    qrows = np.flatnonzero(t - t.min() >= time_window) if t.size else np.zeros(0, np.int64)
+    pct = max(int(round(pos.shape[0] / 100.0)), 1)
+    depth = max([1, pct] + [int(n) for n in ns])
 
-    def allowed(a, b):
+    def allowed(a, b, rows=qrows):
         # A query's database: scans at least time_window seconds older than it.
-        return t[None, :] <= (t[qrows[a:b]] - time_window)[:, None]
+        return t[None, :] <= (t[rows[a:b]] - time_window)[:, None]
 
-    idx, dist = topk_neighbours(d[qrows], d, 1, chunk=chunk, db_valid=allowed)
-    has_db = idx[:, 0] >= 0
-    qrows, idx, dist = qrows[has_db], idx[has_db, 0], dist[has_db, 0]
-    geo_top1 = np.linalg.norm(pos[qrows] - pos[idx], axis=-1)
+    if rank_fn is None:
+        idx, dist = topk_neighbours(d[qrows], d, depth, chunk=chunk, db_valid=allowed)
+        top1 = dist[:, 0] if dist.size else np.zeros(0)
+    else:
+        idx, top1 = rank_fn(qrows, allowed, depth)
+        idx, top1 = np.asarray(idx, np.int64).reshape(qrows.size, -1), np.asarray(top1, np.float64).reshape(-1)
+    has_db = idx[:, 0] >= 0 if idx.size else np.zeros(qrows.size, bool)
+    qrows, idx, top1 = qrows[has_db], idx[has_db], top1[has_db]
+    if qrows.size == 0:
+        nan = float("nan")
+        return {"F1max": nan, "threshold": nan, "R@1": nan, **{f"R@{int(n)}": nan for n in ns}, "R@1%": nan,
+                "num_queries": 0, "num_revisits": 0, "curve": None}
+    geo = np.where(idx >= 0, np.linalg.norm(pos[qrows, None] - pos[np.maximum(idx, 0)], axis=-1), np.inf)
+    geo_top1 = geo[:, 0]
     is_revisit = np.zeros(qrows.size, bool)
     for start in range(0, qrows.size, chunk):
         rows = qrows[start:start + chunk]
         g = np.linalg.norm(pos[rows][:, None, :] - pos[None, :, :], axis=-1)
         ok = t[None, :] <= (t[rows] - time_window)[:, None]
         is_revisit[start:start + chunk] = ((g <= revisit_radius) & ok).any(axis=1)
-    if qrows.size == 0:
-        return {"F1max": float("nan"), "threshold": float("nan"), "R@1": float("nan"), "num_queries": 0,
-                "num_revisits": 0, "curve": None}
-    curve = retrieval_precision_recall(dist, geo_top1, is_revisit, t_pos=revisit_radius, t_neg=t_neg,
+    curve = retrieval_precision_recall(top1, geo_top1, is_revisit, t_pos=revisit_radius, t_neg=t_neg,
                                        num_thresholds=num_thresholds)
     f1, thr = f1_max(curve)
     n_rev = int(is_revisit.sum())
-    r1 = 100.0 * float((is_revisit & (geo_top1 <= revisit_radius)).sum()) / n_rev if n_rev else float("nan")
-    return {"F1max": f1, "threshold": thr, "R@1": r1, "num_queries": int(qrows.size), "num_revisits": n_rev,
-            "curve": curve}
+
+    def recall(n):
+        hit = (geo[:, :n] <= revisit_radius).any(axis=1)
+        return 100.0 * float((is_revisit & hit).sum()) / n_rev if n_rev else float("nan")
+
+    return {"F1max": f1, "threshold": thr, "R@1": recall(1), **{f"R@{int(n)}": recall(int(n)) for n in ns},
+            "R@1%": recall(pct), "num_queries": int(qrows.size), "num_revisits": n_rev, "curve": curve}

@@ -5,7 +5,7 @@ The local decoder is frozen: the forward pass skips it and its parameters get ze
 (optax.multi_transform with set_to_zero), so the returned params still hold the source local
 decoder unchanged. Anchors without a positive and a negative are skipped by the batcher.
 
-Config (`config.adapt`, defaults in `ADAPT_DEFAULTS`): epochs (40), lr (1e-4), decay_epochs
+Config (`config.adapt`, defaults in `train.config.DEFAULTS["adapt"]`): epochs (40), lr (1e-4), decay_epochs
 ((25,)), decay_factor, weight_decay, tuples_per_batch, steps_per_epoch (optional cap), margin,
 seed, keep_checkpoints, log_every. config.model / preprocess / augment as in pre-training.
 """
@@ -17,31 +17,15 @@ import os
 
 import jax
 
-from geoadapt_jax.models import LOCAL_DECODER
-from geoadapt_jax.train.pretrain import (
-    OptimizerConfig,
-    StepConfig,
-    _section,
-    augment_config_of,
-    compiled_step,
-    merged,
-    model_config_of,
-    preprocess_config_of,
-    run_epochs,
-)
+from geoadapt_jax.train.config import DEFAULTS, augment_config_of, model_config_of, preprocess_config_of, resolve
+from geoadapt_jax.train.pretrain import OptimizerConfig, StepConfig, compiled_step, local_decoder_frozen, run_epochs
 from geoadapt_jax.train.state import create_train_state
 
-ADAPT_DEFAULTS = dict(
-    epochs=40, lr=1e-4, decay_epochs=(25,), decay_factor=0.1, weight_decay=0.0,
-    tuples_per_batch=8, steps_per_epoch=None, margin=0.5, seed=0, keep_checkpoints=3, log_every=10,
-)
+__all__ = ["ADAPT_DEFAULTS", "ADAPT_DEVICE_KEYS", "local_decoder_frozen", "run_adapt"]
+
+ADAPT_DEFAULTS = DEFAULTS["adapt"]  # the one table of defaults is train.config.DEFAULTS
 
 ADAPT_DEVICE_KEYS = ("xyz", "mask", "pos_mask", "neg_mask")
-
-
-def local_decoder_frozen(params):
-    """Pytree of bools over params: True on every leaf of the local decoder."""
-    return {k: jax.tree.map(lambda _: k == LOCAL_DECODER, v) for k, v in params.items()}
 
 
 def run_adapt(config, target_train_view, labels, init_params, workdir: str, name: str = "adapt", mesh=None):
@@ -56,7 +40,7 @@ def run_adapt(config, target_train_view, labels, init_params, workdir: str, name
     from geoadapt_jax import distributed
     from geoadapt_jax.data.batching import TupleBatcher
 
-    p = merged(_section(config, "adapt"), ADAPT_DEFAULTS)
+    p = resolve(config, "adapt")
     model_cfg = model_config_of(config)
     pre_cfg = preprocess_config_of(config, model_cfg, target_train_view.name)
     aug_cfg = augment_config_of(config)

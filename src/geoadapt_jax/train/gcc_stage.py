@@ -35,40 +35,21 @@ import optax
 from geoadapt_jax import gcc, losses
 from geoadapt_jax.train.checkpoint import CheckpointManager
 from geoadapt_jax.train.metrics import MetricsWriter
-from geoadapt_jax.train.pretrain import _section, merged, preprocess_config_of
+from geoadapt_jax.train.config import DEFAULTS, preprocess_config_of, resolve, section
 from geoadapt_jax.train.state import TrainState, create_train_state
 
 __all__ = ["GCC_TRAIN_DEFAULTS", "gcc_config_of", "make_gcc_train_step", "pair_metrics", "run_gcc_training"]
 
 # Training-loop fields of the config's "gcc" section; every other key must be a GCCConfig field.
-GCC_TRAIN_DEFAULTS = dict(
-    epochs=5,
-    lr=0.01,
-    schedule="cosine",  # "cosine" or "constant"
-    optimizer="adam",  # "adam" or "sgd"
-    batch_pairs=64,
-    pairs_per_anchor=2,  # positives per anchor, and as many negatives (balanced)
-    max_anchors=None,
-    val_fraction=0.15,
-    pos_radius=3.0,
-    neg_radius=20.0,
-    alpha_pos=0.95,
-    alpha_neg=0.2,
-    embed_batch=8,
-    profile_chunk=64,
-    candidates=None,  # context="anchor": candidates per anchor (None: config.pseudo.k, else 50)
-    context_neg_radius=3.0,  # context="anchor": retrieved candidates beyond this are negatives
-    seed=0,
-    keep_checkpoints=2,
-)
+GCC_TRAIN_DEFAULTS = DEFAULTS["gcc"]  # the one table of defaults is train.config.DEFAULTS
 
 
 def gcc_config_of(config) -> tuple[gcc.GCCConfig, dict]:
     """(GCCConfig, training fields) from the config's "gcc" section (None: all defaults)."""
-    sec = None if config is None else _section(config, "gcc")
+    sec = section(config, "gcc")
     d = {} if sec is None else dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
     model_keys = {f.name for f in dataclasses.fields(gcc.GCCConfig)}
-    train = merged({k: v for k, v in d.items() if k not in model_keys}, GCC_TRAIN_DEFAULTS)
+    train = resolve(config, "gcc")
     return gcc.from_config({k: v for k, v in d.items() if k in model_keys}), train
 
 
@@ -229,6 +210,7 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
         are split over its devices (batch_pairs must be a multiple of the device count).
     """
     gcc_cfg, t = gcc_config_of(config)
+    pseudo = resolve(config, "pseudo")  # K of the candidate sets, and the thresholds reported
     if t["schedule"] not in ("cosine", "constant") or t["optimizer"] not in ("adam", "sgd"):
         raise ValueError(f"gcc: schedule must be cosine|constant and optimizer adam|sgd, got {t['schedule']!r}, {t['optimizer']!r}")
     from geoadapt_jax.data.mining import mine_pairs
@@ -249,8 +231,7 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
     if gcc_cfg.context == "anchor":
         k = t["candidates"]
         if k is None:
-            pseudo = _section(config, "pseudo")
-            k = int(pseudo.get("k", 50)) if pseudo is not None else 50
+            k = int(pseudo["k"])
         x, y, keep = _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k)
         cut = n_val * (x.shape[0] // max(len(anchors), 1))  # rows of the validation anchors come first
         val_x, val_y, val_keep = x[:cut], y[:cut], keep[:cut]
@@ -316,11 +297,12 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
     params = state.params
     beta_of = jax.jit(lambda p, x: jax.nn.sigmoid(gcc.gcc_logit(p, x, gcc_cfg)))
     result = {
-        "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], t["alpha_pos"], t["alpha_neg"]),
-        "val": (pair_metrics(np.asarray(beta_of(params, jnp.asarray(val_prof))), val_rows[:, 2], t["alpha_pos"], t["alpha_neg"])
+        "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], pseudo["alpha_pos"], pseudo["alpha_neg"]),
+        "val": (pair_metrics(np.asarray(beta_of(params, jnp.asarray(val_prof))), val_rows[:, 2], pseudo["alpha_pos"], pseudo["alpha_neg"])
                 if val_prof is not None else None),
-        "alpha_pos": t["alpha_pos"],
-        "alpha_neg": t["alpha_neg"],
+        "alpha_pos": pseudo["alpha_pos"],
+        "alpha_neg": pseudo["alpha_neg"],
+        "candidates": int(k) if gcc_cfg.context == "anchor" else None,
         "gcc_config": dataclasses.asdict(gcc_cfg),
         "timings_s": timings,
     }

@@ -7,7 +7,7 @@ runner calls. Everything random in a step derives from fold_in(run key, step), a
 order from (seed, epoch), so a run resumed from its last checkpoint ends with exactly the
 parameters of an uninterrupted run.
 
-Config (`config.pretrain`, ml-collections; defaults in `DEFAULTS`):
+Config (`config.pretrain`, ml-collections; defaults in `train.config.DEFAULTS["pretrain"]`):
   epochs, lr, decay_epochs, decay_factor, weight_decay: optimisation (paper: 80, 1e-3, (30, 60)).
   tuples_per_batch (T; the batch holds 3T clouds), steps_per_epoch (optional cap).
   margin (triplet delta), m_p, m_n, lambda_n, local_weight: losses.
@@ -35,9 +35,11 @@ import optax
 
 from geoadapt_jax import losses
 from geoadapt_jax.data.batching import Prefetcher
-from geoadapt_jax.models import ModelConfig, PlaceRecognitionNet, init_model
+from geoadapt_jax.models import LOCAL_DECODER, ModelConfig, PlaceRecognitionNet, init_model
 from geoadapt_jax.train import schedules
 from geoadapt_jax.train.checkpoint import CheckpointManager
+from geoadapt_jax.train.config import DEFAULTS as DEFAULTS_TABLE
+from geoadapt_jax.train.config import augment_config_of, merged, model_config_of, preprocess_config_of, resolve, section  # noqa: F401
 from geoadapt_jax.train.correspondences import CorrespondenceConfig, batch_correspondences
 from geoadapt_jax.train.metrics import MetricsWriter, Progress
 from geoadapt_jax.train.state import TrainState, create_train_state, step_key
@@ -45,15 +47,8 @@ from geoadapt_jax.train.state import TrainState, create_train_state, step_key
 # Arrays of a batch that go to the device; "index" and "pose" stay on the host.
 DEVICE_KEYS = ("xyz", "mask", "pos_mask", "neg_mask", "pairs", "corr", "corr_valid")
 
-DEFAULTS = dict(
-    epochs=80, lr=1e-3, decay_epochs=(30, 60), decay_factor=0.1, weight_decay=0.0,
-    tuples_per_batch=8, steps_per_epoch=None,
-    margin=0.5, m_p=0.1, m_n=2.0, lambda_n=1.0, local_weight=1.0,
-    num_corr=256, num_neg=256, neg_exclude_radius=0.5,
-    corr_max_dist=0.3, corr_icp=True, corr_icp_dist=0.6, corr_icp_iters=50,
-    pos_radius=3.0, neg_radius=20.0, val_radius=3.0,
-    seed=0, keep_checkpoints=3, log_every=10, val_max_queries=None,
-)
+# The pretrain section's defaults (the one table of them is train.config.DEFAULTS).
+DEFAULTS = DEFAULTS_TABLE["pretrain"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,13 +63,13 @@ class StepConfig:
     augment: data.AugmentConfig applied on device to every cloud, or None.
     """
 
-    margin: float = 0.5
-    m_p: float = 0.1
-    m_n: float = 2.0
-    lambda_n: float = 1.0
-    local_weight: float = 1.0
-    num_neg: int = 256
-    neg_exclude_radius: float = 0.5
+    margin: float = DEFAULTS_TABLE["pretrain"]["margin"]
+    m_p: float = DEFAULTS_TABLE["pretrain"]["m_p"]
+    m_n: float = DEFAULTS_TABLE["pretrain"]["m_n"]
+    lambda_n: float = DEFAULTS_TABLE["pretrain"]["lambda_n"]
+    local_weight: float = DEFAULTS_TABLE["pretrain"]["local_weight"]
+    num_neg: int = DEFAULTS_TABLE["pretrain"]["num_neg"]
+    neg_exclude_radius: float = DEFAULTS_TABLE["pretrain"]["neg_exclude_radius"]
     augment: Any = None
 
 
@@ -178,51 +173,6 @@ def make_pretrain_step(model_cfg: ModelConfig, cfg: StepConfig, tx: optax.Gradie
 # The loop.
 
 
-def merged(section, defaults: dict) -> dict:
-    """A config section (ConfigDict, dict or None) over defaults; unknown keys are an error."""
-    d = {} if section is None else dict(section.to_dict() if hasattr(section, "to_dict") else section)
-    unknown = sorted(set(d) - set(defaults))
-    if unknown:
-        raise ValueError(f"unknown config fields {unknown}; known: {sorted(defaults)}")
-    return {**defaults, **d}
-
-
-def _section(config, name):
-    try:
-        return config[name]
-    except (KeyError, AttributeError):
-        return None
-
-
-def model_config_of(config) -> ModelConfig:
-    sec = _section(config, "model")
-    return ModelConfig.from_config(sec) if sec else ModelConfig.demo()
-
-
-def preprocess_config_of(config, model_cfg: ModelConfig, dataset_name: str = "synthetic"):
-    from geoadapt_jax.data.preprocess import PreprocessConfig
-
-    sec = _section(config, "preprocess")
-    pc = PreprocessConfig.from_config(sec) if sec else PreprocessConfig.for_dataset(dataset_name)
-    if pc.num_points != model_cfg.num_points:
-        raise ValueError(
-            f"config: preprocess.num_points ({pc.num_points}) must equal model.num_points ({model_cfg.num_points})"
-        )
-    return pc
-
-
-def augment_config_of(config):
-    from geoadapt_jax.data.augment import AugmentConfig
-
-    sec = _section(config, "augment")
-    if sec is None:
-        return AugmentConfig()
-    d = dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
-    if d.pop("enabled", True) is False:
-        return None
-    return AugmentConfig(**d)
-
-
 @dataclasses.dataclass(frozen=True)
 class OptimizerConfig:
     """Adam with step decay: lr, epochs at which lr *= decay_factor, optimizer steps per epoch,
@@ -236,12 +186,15 @@ class OptimizerConfig:
     freeze_local: bool = False
 
 
+def local_decoder_frozen(params):
+    """Pytree of bools over params: True on every leaf of the local decoder."""
+    return {k: jax.tree.map(lambda _: k == LOCAL_DECODER, v) for k, v in params.items()}
+
+
 @functools.lru_cache(maxsize=8)
 def compiled_step(model_cfg: ModelConfig, step_cfg: StepConfig, opt: OptimizerConfig):
     """(tx, schedule, jitted step) for hashable configs, cached: a second run in the same process
     (a resumed run, a sweep, the tests) reuses the compiled step instead of compiling again."""
-    from geoadapt_jax.train.adapt import local_decoder_frozen
-
     tx, schedule = make_optimizer(opt.lr, opt.steps_per_epoch, opt.decay_epochs, opt.decay_factor, opt.weight_decay,
                                   frozen=local_decoder_frozen if opt.freeze_local else None)
     return tx, schedule, make_train_step(model_cfg, step_cfg, tx, schedule)
@@ -376,7 +329,7 @@ def run_pretrain(config, source_train, source_val, workdir: str, mesh=None):
     from geoadapt_jax.data.batching import TupleBatcher
     from geoadapt_jax.data.mining import mine_pairs
 
-    p = merged(_section(config, "pretrain"), DEFAULTS)
+    p = resolve(config, "pretrain")
     model_cfg = model_config_of(config)
     pre_cfg = preprocess_config_of(config, model_cfg, source_train.name)
     aug_cfg = augment_config_of(config)
