@@ -22,6 +22,7 @@ from geoadapt_jax.ops.se3 import se3_from_quaternion, se3_from_rpy, se3_invert
 __all__ = [
     "DataFormatError",
     "MULRAN_T_BASE_LIDAR",
+    "NCLT_T_BODY_VELODYNE",
     "associate_nearest",
     "lzf_decompress",
     "nonfinite_dropped_count",
@@ -623,6 +624,13 @@ def write_wild_places_poses(csv_path: PathLike, timestamps: np.ndarray, poses: n
             f.write(f"{r[0]:.6f}," + ",".join(f"{v:.10g}" for v in r[1:]) + "\n")
 
 
+# Body -> Velodyne extrinsic of the NCLT Segway, as published with the dataset (x_body_velodyne):
+# t = (0.002, -0.004, -0.957) m (the Velodyne sits about 0.96 m above the body origin; z is down),
+# roll 0.807, pitch 0.166, yaw -90.703 degrees, R = Rz(yaw) Ry(pitch) Rx(roll). Points in the
+# Velodyne frame map into the body frame with it: T_world_velodyne = T_world_body @ this.
+NCLT_T_BODY_VELODYNE = se3_from_rpy(np.deg2rad(0.807), np.deg2rad(0.166), np.deg2rad(-90.703), np.array([0.002, -0.004, -0.957]))
+
+
 def read_nclt_poses(csv_path: PathLike, *, expected_count: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """NCLT ``groundtruth_<date>.csv`` (no header: utime, x, y, z, roll, pitch, heading) ->
     (utime [S] int64 microseconds, T_world_body [S, 4, 4] float64).
@@ -630,6 +638,7 @@ def read_nclt_poses(csv_path: PathLike, *, expected_count: int | None = None) ->
     The world frame is NCLT's local NED frame (x north, y east, z down), the pose that of the
     Segway body; R = Rz(heading) Ry(pitch) Rx(roll). Rows with non-finite values (the files
     start with some) are dropped with a warning; ``expected_count`` applies to the rows kept.
+    The Velodyne's pose is ``T_world_body @ NCLT_T_BODY_VELODYNE`` (what ``load_nclt`` returns).
     """
     p = _existing(csv_path, "NCLT ground-truth CSV")
     rows = _numeric_rows(p, 7, "utime,x,y,z,roll,pitch,heading")

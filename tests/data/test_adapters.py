@@ -85,6 +85,9 @@ def test_kitti_layouts(tmp_path):
     np.testing.assert_allclose(ds.timestamps[4:], [0.0, 0.1, 0.2])  # no times.txt: 10 Hz
     assert ds.paths[3].endswith("000005.bin") and ds.load(3).shape == (64, 4)
     assert ds.splits["train"].tolist() == list(range(7))
+    dflt = load_kitti(tmp_path)  # the sequences of 00..10 that are present
+    assert dflt.names == ("00", "01") and len(dflt) == 7
+    assert dflt.meta["missing_sequences"] == [f"{i:02d}" for i in range(2, 11)]
 
 
 def test_kitti_errors(tmp_path):
@@ -141,6 +144,11 @@ def test_mulran(tmp_path):
     np.testing.assert_allclose(ds.timestamps[1] - ds.timestamps[0], 0.2, atol=1e-6)
     with pytest.raises(DatasetNotFoundError, match="MulRan dataset"):
         load_mulran(tmp_path, sequences=("DCC/02",))
+    dflt = load_mulran(tmp_path)  # the standard sequences that are present
+    assert dflt.names == ("DCC/01", "Riverside/01") and dflt.meta["missing_sequences"] == ["DCC/02", "Riverside/03"]
+    np.testing.assert_allclose(dflt.poses, ds.poses)
+    with pytest.raises(DatasetNotFoundError, match="none of the standard sequences"):
+        load_mulran(tmp_path / "DCC")
 
 
 # ------------------------------------------------------------------------------------- NCLT
@@ -166,12 +174,29 @@ def test_nclt(tmp_path):
     assert len(ds) == 6 and ds.names == dates
     assert ds.splits["train"].tolist() == [0, 1] and ds.splits["database"].tolist() == [2, 3]
     assert ds.splits["query"].tolist() == [4, 5] and ds.splits["eval"].tolist() == [2, 3, 4, 5]
-    np.testing.assert_allclose(ds.positions()[:, :2], [[2, 0], [6, 0], [2, 1], [6, 1], [2, 2], [6, 2]])
-    np.testing.assert_allclose(ds.poses[0, :3, :3], Rotation.from_euler("z", 0.3).as_matrix(), atol=1e-9)
+    # Poses are the Velodyne's: the body's ground truth composed with NCLT's published
+    # body-to-Velodyne calibration (x, y, z m; roll, pitch, yaw deg; R = Rz Ry Rx).
+    body_velo = np.eye(4)
+    body_velo[:3, :3] = Rotation.from_euler("xyz", [0.807, 0.166, -90.703], degrees=True).as_matrix()
+    body_velo[:3, 3] = [0.002, -0.004, -0.957]
+    body = np.eye(4)
+    body[:3, :3] = Rotation.from_euler("z", 0.3).as_matrix()
+    for j, (x, y) in enumerate([[2, 0], [6, 0], [2, 1], [6, 1], [2, 2], [6, 2]]):
+        body[:3, 3] = [x, y, 0.0]
+        np.testing.assert_allclose(ds.poses[j], body @ body_velo, atol=1e-9)
     np.testing.assert_allclose(ds.load(0)[:, :3], [[1.0, 2.0, -1.5], [10.0, -5.0, 0.25]], atol=0.003)
     assert [(p.database_run, p.query_run) for p in ds.eval_pairs()] == [(1, 2)]
+    # Default dates: those of the standard lists that are present.
+    dflt = load_nclt(tmp_path)
+    assert dflt.names == dates and dflt.meta["missing_dates"] == ["2012-01-15", "2012-11-17", "2012-12-01", "2013-02-23", "2013-04-05"]
+    assert {k: v.tolist() for k, v in dflt.splits.items()} == {k: v.tolist() for k, v in ds.splits.items()}
     with pytest.raises(DatasetNotFoundError, match="North Campus Long-Term"):
-        load_nclt(tmp_path)  # the default dates are not there
+        load_nclt(tmp_path, train=("2012-01-15",))  # a named date that is not there
+    for u in (tmp_path / "2012-11-16" / "velodyne_sync").iterdir():
+        u.unlink()
+    (tmp_path / "2012-11-16" / "velodyne_sync").rmdir()
+    with pytest.raises(DatasetNotFoundError, match="only one evaluation date present"):
+        load_nclt(tmp_path)  # a database but no query
 
 
 # ------------------------------------------------------------------------------------ ALITA

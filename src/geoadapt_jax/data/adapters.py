@@ -13,6 +13,7 @@ how the benchmarks split them.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 from pathlib import Path
@@ -43,6 +44,8 @@ NCLT_TRAIN = ("2012-01-08", "2012-01-15")
 NCLT_EVAL = ("2012-11-04", "2012-11-16", "2012-11-17", "2012-12-01", "2013-02-23", "2013-04-05")
 KITTI_FRAME_PERIOD_S = 0.1  # 10 Hz Velodyne, used when times.txt is absent
 
+log = logging.getLogger(__name__)
+
 
 def _io():
     # Imported lazily: the package must import even where io is being rebuilt, and this keeps
@@ -61,6 +64,18 @@ def _missing(dataset: str, looked_at, problem: str, layout: str, source: str) ->
 
 def _files(d: Path, suffix: str) -> list[Path]:
     return [p for p in d.iterdir() if p.is_file() and p.suffix.lower() == suffix] if d.is_dir() else []
+
+
+def _present(dataset: str, standard: Sequence[str], is_present, looked_at: str, what: str, layout: str,
+             source: str) -> tuple[tuple[str, ...], list[str]]:
+    """The runs of a standard list that exist (at least one), and the missing ones (logged)."""
+    present = tuple(s for s in standard if is_present(s))
+    missing = [s for s in standard if s not in present]
+    if not present:
+        raise _missing(dataset, looked_at, f"none of the standard {what} {list(standard)} found", layout, source)
+    if missing:
+        log.info("%s: %s %s not found, using the %d present: %s", dataset, what, missing, len(present), list(present))
+    return present, missing
 
 
 def _numeric_sort(paths: list[Path]) -> list[Path]:
@@ -139,11 +154,20 @@ KITTI_SOURCE = (
 def load_kitti(root, sequences: Sequence[str | int] | None = None, name: str = "kitti") -> ScanDataset:
     """KITTI odometry (the source protocol uses all 11 sequences 00-10; one run each).
 
-    Scans are frame-numbered; poses and times are indexed by the frame number in the file name,
-    so a folder holding only some frames of a sequence works. Splits: {"train": all}.
+    ``sequences=None``: those of 00-10 that are present (a ``sequences/XX/velodyne/`` folder; at
+    least one), the others listed in ``meta["missing_sequences"]``; named sequences must all
+    exist. Scans are frame-numbered; poses and times are indexed by the frame number in the file
+    name, so a folder holding only some frames of a sequence works. Splits: {"train": all}.
     """
     root = Path(root)
-    seqs = tuple(f"{int(s):02d}" if str(s).isdigit() else str(s) for s in (sequences or KITTI_SEQUENCES))
+    missing: list[str] = []
+    if sequences is None:
+        seqs, missing = _present(
+            "KITTI", KITTI_SEQUENCES, lambda s: (root / "sequences" / s / "velodyne").is_dir(),
+            f"{root / 'sequences' / KITTI_SEQUENCES[0] / 'velodyne'} .. {KITTI_SEQUENCES[-1]}", "sequences",
+            KITTI_LAYOUT, KITTI_SOURCE)
+    else:
+        seqs = tuple(f"{int(s):02d}" if str(s).isdigit() else str(s) for s in sequences)
     plan = []
     for s in seqs:
         d = root / "sequences" / s
@@ -193,7 +217,7 @@ def load_kitti(root, sequences: Sequence[str | int] | None = None, name: str = "
         reader=io.read_kitti_bin,
         splits={"train": np.arange(n)},
         poses=np.concatenate(poses) if all(has) else None,
-        meta={"preset": "kitti", "eval_radius": 3.0, "time_window": 30.0},
+        meta={"preset": "kitti", "eval_radius": 3.0, "time_window": 30.0, "missing_sequences": missing},
     )
 
 
@@ -213,14 +237,21 @@ def _mulran_dir(root: Path, seq: str) -> tuple[Path, Path] | None:
     return None
 
 
-def load_mulran(root, sequences: Sequence[str] = MULRAN_SEQUENCES, max_dt: float = 0.1, name: str = "mulran") -> ScanDataset:
+def load_mulran(root, sequences: Sequence[str] | None = None, max_dt: float = 0.1, name: str = "mulran") -> ScanDataset:
     """MulRan (LoGG3D-Net's training sequences by default), one run per sequence.
 
-    Each scan takes the global pose nearest in time (within ``max_dt`` seconds; scans without
-    one are dropped and counted in ``meta["dropped_without_pose"]``), composed with the fixed
-    base-to-lidar extrinsic: T_world_lidar = T_world_base @ T_base_lidar. Splits: {"train": all}.
+    ``sequences=None``: those of ``MULRAN_SEQUENCES`` (DCC/01, DCC/02, Riverside/01,
+    Riverside/03) that are present (at least one), the others listed in
+    ``meta["missing_sequences"]``; named sequences must all exist. Each scan takes the global
+    pose nearest in time (within ``max_dt`` seconds; scans without one are dropped and counted in
+    ``meta["dropped_without_pose"]``), composed with the fixed base-to-lidar extrinsic:
+    T_world_lidar = T_world_base @ T_base_lidar. Splits: {"train": all}.
     """
     root = Path(root)
+    missing: list[str] = []
+    if sequences is None:
+        sequences, missing = _present("MulRan", MULRAN_SEQUENCES, lambda s: _mulran_dir(root, s) is not None,
+                                      f"{root}/<Env>/<NN>/Ouster", "sequences", MULRAN_LAYOUT, MULRAN_SOURCE)
     plan = []
     for s in sequences:
         found = _mulran_dir(root, s)
@@ -248,7 +279,8 @@ def load_mulran(root, sequences: Sequence[str] = MULRAN_SEQUENCES, max_dt: float
         return np.asarray(pose_ns) * 1e-9, pose
 
     return _timestamped_runs("MulRan", plan, read_poses, max_dt, name, io.read_mulran_bin,
-                             {"preset": "mulran", "eval_radius": 3.0, "time_window": 90.0})
+                             {"preset": "mulran", "eval_radius": 3.0, "time_window": 90.0,
+                              "missing_sequences": missing})
 
 
 # ------------------------------------------------------------------------------------- NCLT
@@ -260,20 +292,40 @@ NCLT_SOURCE = "The University of Michigan North Campus Long-Term (NCLT) dataset 
 
 def load_nclt(
     root,
-    train: Sequence[str] = NCLT_TRAIN,
-    eval: Sequence[str] = NCLT_EVAL,  # noqa: A002 - the protocol's own word
+    train: Sequence[str] | None = None,
+    eval: Sequence[str] | None = None,  # noqa: A002 - the protocol's own word
     database: Sequence[str] | None = None,
     max_dt: float = 0.1,
     name: str = "nclt",
 ) -> ScanDataset:
     """NCLT: train runs and evaluation runs (one run per date).
 
-    Splits: "train" = the train dates; "database" = the ``database`` dates (default: the first
-    evaluation date); "query" = the other evaluation dates; "eval" = all evaluation dates.
-    Scans take the ground-truth pose nearest in time (within ``max_dt`` s; others dropped).
-    Positions are the robot body's (NED ground truth), not the Velodyne's.
+    ``train=None`` / ``eval=None``: the dates of ``NCLT_TRAIN`` / ``NCLT_EVAL`` that are present
+    (a ``<date>/velodyne_sync/`` folder): at least one training date and two evaluation dates
+    (a database and a query); the missing ones are listed in ``meta["missing_dates"]``. Named
+    dates must all exist. Splits: "train" = the train dates; "database" = the ``database`` dates
+    (default: the first evaluation date); "query" = the other evaluation dates; "eval" = all
+    evaluation dates. Scans take the ground-truth pose nearest in time (within ``max_dt`` s;
+    others dropped). Poses are the Velodyne's, T_world_velodyne = T_world_body @
+    ``io.NCLT_T_BODY_VELODYNE`` (world: NCLT's NED frame), so they move the scans (in the
+    Velodyne frame) onto the world.
     """
     root = Path(root)
+    missing: list[str] = []
+    has = lambda d: (root / d / "velodyne_sync").is_dir()  # noqa: E731
+    if train is None:
+        train, gone = _present("NCLT", NCLT_TRAIN, has, f"{root}/<date>/velodyne_sync", "training dates",
+                               NCLT_LAYOUT, NCLT_SOURCE)
+        missing += gone
+    if eval is None:
+        eval, gone = _present("NCLT", NCLT_EVAL, has, f"{root}/<date>/velodyne_sync", "evaluation dates",
+                              NCLT_LAYOUT, NCLT_SOURCE)
+        missing += gone
+        if len(eval) < 2:
+            raise _missing("NCLT", root, f"only one evaluation date present ({eval[0]}); evaluation needs two of "
+                           f"{list(NCLT_EVAL)}, the first as database and the others as queries",
+                           NCLT_LAYOUT, NCLT_SOURCE)
+    train, eval = tuple(train), tuple(eval)
     database = tuple(database) if database is not None else tuple(eval[:1])
     dates = tuple(dict.fromkeys(tuple(train) + tuple(eval)))
     unknown = [d for d in database if d not in eval]
@@ -300,6 +352,7 @@ def load_nclt(
     paths, ts, seq, poses, dropped = [], [], [], [], 0
     for k, (date, scans, stamps, gt) in enumerate(plan):
         utime, pose = io.read_nclt_poses(gt)
+        pose = pose @ io.NCLT_T_BODY_VELODYNE  # T_world_body -> T_world_velodyne
         idx, ok = _associate(stamps * 1e-6, np.asarray(utime) * 1e-6, max_dt, f"{gt} ({date})")
         dropped += int((~ok).sum())
         paths += [str(scans[i]) for i in np.flatnonzero(ok)]
@@ -322,7 +375,7 @@ def load_nclt(
             "eval": in_dates(eval),
         },
         poses=np.concatenate(poses),
-        meta={"preset": "nclt", "eval_radius": 3.0, "dropped_without_pose": dropped},
+        meta={"preset": "nclt", "eval_radius": 3.0, "dropped_without_pose": dropped, "missing_dates": missing},
     )
 
 
@@ -405,7 +458,8 @@ def load_alita(root, val: str = "val_5", name: str = "alita") -> ScanDataset:
 WILD_PLACES_LAYOUT = """  v2: ROOT/<Env>/<run>/Clouds_downsampled/<timestamp>.pcd + ROOT/<Env>/<run>/poses_aligned.csv
   v3: ROOT/<V-01..K-04>/Clouds_downsampled/<time>.bin + ROOT/<run>/submap_poses.csv  (or under ROOT/<Env>/)
   (<Env> = Venman or Karawatha; poses: timestamp, x, y, z, qx, qy, qz, qw)
-  test regions: the test_regions argument, or ROOT/<Env>/test_regions.json ([[x, y, radius], ...])"""
+  test regions (needed for evaluation): the test_regions argument, or test_regions.json beside the runs
+  (v2: ROOT/<Env>/test_regions.json, v3: ROOT/test_regions.json; [[x, y, radius], ...], metres)"""
 WILD_PLACES_SOURCE = "Wild-Places (CSIRO Data61, data.csiro.au; github.com/csiro-robotics/Wild-Places)"
 
 
@@ -446,7 +500,9 @@ def load_wild_places(
     ``train_buffer``), "query" = clouds inside a test region, "database" = every cloud;
     ``eval_pairs()`` then gives, for runs i != j, queries of run j against all of run i.
     Test regions are [[x, y, radius], ...] in the aligned world frame, metres: from the argument,
-    else ``<Env>/test_regions.json``; without them only "train" and "database" exist.
+    else ``test_regions.json`` in the folder holding the runs (v2: ``ROOT/<Env>/``; v3 with the
+    runs directly under ROOT: ``ROOT/``). Without them only "train" and "database" exist and a
+    warning is logged: Wild-Places evaluation (the "query" split and ``eval_pairs()``) needs them.
     """
     if version not in ("auto", "v2", "v3"):
         raise ValueError(f"load_wild_places: version must be 'auto', 'v2' or 'v3', got {version!r}")
@@ -470,6 +526,10 @@ def load_wild_places(
         plan.append((run, [scans[i] for i in order], stamps[order], pose_file))
     if test_regions is None and (base / "test_regions.json").is_file():
         test_regions = json.loads((base / "test_regions.json").read_text())
+    if test_regions is None:
+        log.warning("Wild-Places %s: no test regions (neither the test_regions argument nor %s); only the train and "
+                    "database splits exist, and evaluation, which needs the query split, cannot run",
+                    env, base / "test_regions.json")
     ds = _timestamped_runs(
         "Wild-Places", plan, _io().read_wild_places_poses, max_dt,
         name or f"wild_places_{env.lower()}",
@@ -515,17 +575,20 @@ def _with_test_regions(ds: ScanDataset, regions, train_buffer: float) -> ScanDat
 
 
 # -------------------------------------------------------------------------------- synthetic
-SYNTHETIC_LAYOUT = """  DIR/meta.json   {"world": "urban"|"forest", "sensor", "test_regions": [[x, y, r], ...], ...}
+SYNTHETIC_LAYOUT = """  DIR/meta.json   {"world": "urban"|"forest", "sensor", "layout", "test_regions": [[x, y, r], ...], ...}
   urban, campus: DIR/sequences/<NN>/{velodyne/%06d.bin, poses.txt, calib.txt, times.txt}   (KITTI layout)
-  forest: DIR/Forest/<NN>/{Clouds_downsampled/<t>.pcd, poses_aligned.csv}           (Wild-Places v2)"""
+  forest: DIR/Forest/<NN>/{Clouds_downsampled/<t>.pcd, poses_aligned.csv}           (Wild-Places v2)
+  (other layouts on request: --layout mulran|nclt|alita|wild_places_v3, --env Venman|Karawatha)"""
 SYNTHETIC_SOURCE = "generated on this machine: python -m geoadapt_jax.data.synthetic --world urban|forest ... --out DIR"
 
 
 def load_synthetic(root) -> ScanDataset:
     """A simulated dataset written by ``geoadapt_jax.data.synthetic`` (DIR = one world/sensor).
 
-    urban (KITTI layout): splits "train" = all, plus "query"/"database" if meta.json lists test
-    regions. forest (Wild-Places v2 layout): the Wild-Places splits with meta.json's test regions.
+    KITTI layout (urban, campus by default): splits "train" = all, plus "query"/"database" if
+    meta.json lists test regions. Wild-Places layout (the forest by default, environment and
+    version from meta.json): the Wild-Places splits with meta.json's test regions. Datasets in
+    the MulRan, NCLT or ALITA layout are read by their own loader (``load_mulran(DIR)``, ...).
     """
     root = Path(root)
     meta_file = root / "meta.json"
@@ -541,7 +604,11 @@ def load_synthetic(root) -> ScanDataset:
     name = f"synthetic_{world}_{sensor}"
     regions = meta.get("test_regions") or None
     base_meta = {"preset": "synthetic", "eval_radius": 3.0, "world": world, "sensor": sensor, "seed": meta.get("seed")}
-    if world in ("urban", "campus"):
+    layout = meta.get("layout") or {"urban": "kitti", "campus": "kitti", "forest": "wild_places"}.get(world)
+    if layout in ("mulran", "nclt", "alita"):
+        raise _missing("synthetic", meta_file, f"this dataset is in the {layout} layout: load it with "
+                       f"load_{layout}({str(root)!r}) (dataset kind {layout!r})", SYNTHETIC_LAYOUT, SYNTHETIC_SOURCE)
+    if layout == "kitti":
         seq_dir = root / "sequences"
         seqs = sorted(p.name for p in seq_dir.iterdir() if p.is_dir()) if seq_dir.is_dir() else []
         if not seqs:
@@ -552,11 +619,12 @@ def load_synthetic(root) -> ScanDataset:
             ds = _with_test_regions(ds, regions, 0.0)
             ds.splits["train"] = np.arange(len(ds))  # the source trains on everything
         return ds
-    if world == "forest":
+    if layout == "wild_places":
+        env, version = meta.get("env", "Forest"), meta.get("wild_places_version", "v2")
         try:
-            ds = load_wild_places(root, env="Forest", version="v2", test_regions=regions, name=name)
+            ds = load_wild_places(root, env=env, version=version, test_regions=regions, name=name)
         except DatasetNotFoundError as e:
-            raise _missing("synthetic", root / "Forest", f"forest layout incomplete ({str(e).splitlines()[0]})", SYNTHETIC_LAYOUT, SYNTHETIC_SOURCE) from None
+            raise _missing("synthetic", root / env, f"Wild-Places layout incomplete ({str(e).splitlines()[0]})", SYNTHETIC_LAYOUT, SYNTHETIC_SOURCE) from None
         ds.meta.update(base_meta)
         return ds
     raise _missing("synthetic", meta_file, f"unknown world {world!r}", SYNTHETIC_LAYOUT, SYNTHETIC_SOURCE)
