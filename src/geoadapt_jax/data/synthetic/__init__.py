@@ -2,20 +2,23 @@
 
 Worlds are analytic primitives (boxes, capped cylinders, ellipsoids) on a flat or heightfield
 terrain, generated from a seed; scans are exact ray casts in JAX with distance and sector
-culling; datasets are written in the KITTI and Wild-Places layouts the real readers load.
+culling; datasets are written in the layouts the real loaders read (KITTI and Wild-Places by
+default; MulRan, NCLT, ALITA and the real Wild-Places names on request, see `layouts`).
 
   make_world(name, seed)                        -> World
   SENSORS["hdl64" | "os1_64" | "hdl32" | "vlp16"] -> Sensor
   make_runs(world, runs, scans_per_run, seed, sensor) -> [Run]
   cast_scan(world, pose, sensor, key=..., run=0)  -> Scan
-  generate_dataset(world, sensor, runs, scans_per_run, seed, out) -> path
+  generate_dataset(world, sensor, runs, scans_per_run, seed, out, layout=None, env=None,
+                   wild_places_version=None) -> path
   generate_demo(out)                             -> {"source": path, "target": path}
 
 Command line: ``python -m geoadapt_jax.data.synthetic --world forest --sensor vlp16 --runs 4
---scans-per-run 500 --seed 0 --out DIR`` (or ``--demo --out DIR``).
+--scans-per-run 500 --seed 0 --out DIR`` (``--layout kitti|mulran|nclt|alita|wild_places|wild_places_v3``,
+``--env Venman|Karawatha``), or ``--demo --out DIR``.
 """
 
-from geoadapt_jax.data.synthetic.generate import DEMO, LAYOUTS, generate_dataset, generate_demo
+from geoadapt_jax.data.synthetic.generate import DEMO, LAYOUT_CHOICES, LAYOUTS, generate_dataset, generate_demo
 from geoadapt_jax.data.synthetic.primitives import BOX, CYLINDER, ELLIPSOID, MATERIALS, Primitives, Terrain
 from geoadapt_jax.data.synthetic.raycast import HIT_NONE, HIT_TERRAIN, CastConfig, Scan, ScanCaster, cast_scan
 from geoadapt_jax.data.synthetic.sensors import SENSORS, Sensor, get_sensor
@@ -23,7 +26,7 @@ from geoadapt_jax.data.synthetic.trajectory import Run, held_out_regions, make_r
 from geoadapt_jax.data.synthetic.worlds import WORLDS, World, make_world
 
 __all__ = [
-    "BOX", "CYLINDER", "ELLIPSOID", "HIT_NONE", "HIT_TERRAIN", "DEMO", "LAYOUTS", "MATERIALS", "SENSORS", "WORLDS",
+    "BOX", "CYLINDER", "ELLIPSOID", "HIT_NONE", "HIT_TERRAIN", "DEMO", "LAYOUT_CHOICES", "LAYOUTS", "MATERIALS", "SENSORS", "WORLDS",
     "CastConfig", "Primitives", "Run", "Scan", "ScanCaster", "Sensor", "Terrain", "World",
     "cast_scan", "generate_dataset", "generate_demo", "get_sensor", "held_out_regions", "make_runs", "make_world",
 ]

@@ -1,10 +1,12 @@
 """Generation of synthetic datasets on disk: worlds + runs + ray-cast scans, in real layouts.
 
-`generate_dataset` writes one dataset directory ``OUT/<world>_<sensor>/``: the KITTI odometry
-layout for urban and campus worlds, the Wild-Places v2 layout for the forest, plus meta.json.
-It is deterministic for a seed (same bytes), and resumable: meta.json carries a hash of every
-parameter; a complete dataset with the same hash is skipped, a partial one continues with the
-scans whose files are missing (files are written atomically, so an existing file is whole).
+`generate_dataset` writes one dataset directory ``OUT/<world>_<sensor>/``: by default the KITTI
+odometry layout for urban and campus worlds and the Wild-Places v2 layout (environment
+"Forest") for the forest; on request the MulRan, NCLT, ALITA or Wild-Places (v2 / v3, Venman /
+Karawatha) layout (`layouts.py`), plus meta.json. It is deterministic for a seed (same bytes),
+and resumable: meta.json carries a hash of every parameter; a complete dataset with the same
+hash is skipped, a partial one continues with the scans whose files are missing (files are
+written atomically, so an existing file is whole).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import pathlib
 import shutil
 
@@ -20,13 +23,22 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from geoadapt_jax.data.synthetic import writers
+from geoadapt_jax.data.synthetic.layouts import (
+    DATASET_SENSORS, LAYOUT_NAMES, WILD_PLACES_ENVS, WILD_PLACES_VERSIONS, make_layout,
+)
 from geoadapt_jax.data.synthetic.raycast import CastConfig, ScanCaster
-from geoadapt_jax.data.synthetic.sensors import Sensor, get_sensor
-from geoadapt_jax.data.synthetic.trajectory import Run, held_out_regions, make_runs
+from geoadapt_jax.data.synthetic.sensors import SENSORS, Sensor, get_sensor
+from geoadapt_jax.data.synthetic.trajectory import held_out_regions, make_runs
 from geoadapt_jax.data.synthetic.worlds import DEFAULT_ROUTE_LENGTH, WORLDS, make_world
 
+log = logging.getLogger(__name__)
+
 GENERATOR_VERSION = 1
+# Version of the writers of the layouts added after the first two (MulRan, NCLT, ALITA, the
+# real Wild-Places names); hashed only for those, so the default datasets keep their hashes.
+LAYOUT_VERSION = 1
 LAYOUTS = {"urban": "kitti", "campus": "kitti", "forest": "wild_places"}
+LAYOUT_CHOICES = LAYOUT_NAMES + ("wild_places_v3",)  # the last: wild_places with version v3
 DEMO = {"source": ("urban", "hdl64", 4, 500), "target": ("forest", "vlp16", 4, 500)}
 
 
@@ -39,66 +51,48 @@ def params_hash(params: dict) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
 
 
-class _KittiWriter:
-    def __init__(self, root: pathlib.Path):
-        self.root = root
-
-    def seq(self, run: int) -> pathlib.Path:
-        return self.root / "sequences" / f"{run:02d}"
-
-    def scan_path(self, run: int, i: int, r: Run) -> pathlib.Path:
-        return self.seq(run) / "velodyne" / f"{i:06d}.bin"
-
-    def write_scan(self, path, points):
-        writers.write_bin(path, points)
-
-    def finish_run(self, run: int, r: Run):
-        writers.write_kitti_calib(self.seq(run) / "calib.txt")
-        writers.write_kitti_poses(self.seq(run) / "poses.txt", r.poses)
-        writers.write_kitti_times(self.seq(run) / "times.txt", r.timestamps - r.timestamps[0])
-
-    @staticmethod
-    def count_points(path: pathlib.Path) -> int:
-        return path.stat().st_size // 16
-
-
-class _WildPlacesWriter:
-    def __init__(self, root: pathlib.Path):
-        self.root = root
-
-    def run_dir(self, run: int) -> pathlib.Path:
-        return self.root / "Forest" / f"{run + 1:02d}"
-
-    def scan_path(self, run: int, i: int, r: Run) -> pathlib.Path:
-        return self.run_dir(run) / "Clouds_downsampled" / writers.wild_places_scan_name(r.timestamps[i])
-
-    def write_scan(self, path, points):
-        writers.write_pcd(path, points)
-
-    def finish_run(self, run: int, r: Run):
-        writers.write_wild_places_poses(self.run_dir(run) / "poses_aligned.csv", r.timestamps, r.poses)
-
-    @staticmethod
-    def count_points(path: pathlib.Path) -> int:
-        with open(path, "rb") as f:
-            head = f.read(512)
-        n = int(head.split(b"\nPOINTS ")[1].split(b"\n")[0])
-        return n
+def _layout_options(layout, env, version) -> tuple[str, str, str]:
+    """Checks and normalises (layout, Wild-Places env, Wild-Places version)."""
+    if layout == "wild_places_v3":
+        if version not in (None, "v3"):
+            raise ValueError(f"layout 'wild_places_v3' is version v3, but wild_places_version={version!r} was given")
+        layout, version = "wild_places", "v3"
+    if layout not in LAYOUT_NAMES:
+        raise ValueError(f"unknown layout {layout!r}; expected one of {LAYOUT_CHOICES}")
+    if layout != "wild_places":
+        for what, value in (("env", env), ("wild_places_version", version)):
+            if value is not None:
+                raise ValueError(f"{what}={value!r} applies to the wild_places layout only, not {layout!r} "
+                                 "(MulRan's environments come from its sequence names)")
+        return layout, "Forest", "v2"
+    env = "Forest" if env is None else str(env).capitalize()
+    if env not in WILD_PLACES_ENVS:
+        raise ValueError(f"unknown Wild-Places environment {env!r}; expected one of {WILD_PLACES_ENVS}")
+    version = "v2" if version is None else version
+    if version not in WILD_PLACES_VERSIONS:
+        raise ValueError(f"unknown Wild-Places version {version!r}; expected one of {WILD_PLACES_VERSIONS}")
+    return layout, env, version
 
 
 def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run: int, seed: int,
-                     out: str | pathlib.Path, *, layout: str | None = None, config: CastConfig = CastConfig(),
+                     out: str | pathlib.Path, *, layout: str | None = None, env: str | None = None,
+                     wild_places_version: str | None = None, config: CastConfig = CastConfig(),
                      route_length: float | None = None, overwrite: bool = False,
                      progress: bool = True) -> pathlib.Path:
     """Writes ``out/<world>_<sensor>/`` and returns that path.
 
     Args:
       world: "urban", "forest" or "campus".
-      sensor: a key of SENSORS or a `Sensor` (e.g. a noise-free variant for tests).
+      sensor: a key of SENSORS or a `Sensor` (e.g. a noise-free variant for tests). A layout made
+        with another dataset's sensor (e.g. MulRan with hdl64) is logged as a warning.
       runs, scans_per_run: traversals of the same route and scans in each (~1.5 m apart).
       seed: world, trajectories and sensor noise all derive from it.
       out: parent directory.
-      layout: "kitti" or "wild_places"; defaults to KITTI for urban/campus, Wild-Places for forest.
+      layout: "kitti", "mulran", "nclt", "alita", "wild_places" or "wild_places_v3"; defaults to
+        KITTI for urban/campus, Wild-Places for forest. Run counts: ALITA >= 3 (the last two
+        are DATABASE/val_5 and QUERY/val_5), NCLT 3..8 (see `layouts.nclt_dates`).
+      env: Wild-Places environment, "Venman" or "Karawatha" (default "Forest", the demo's).
+      wild_places_version: "v2" (default) or "v3".
       config: ray-caster sizes.
       route_length: metres of route in the generated world (default `route_length_for`).
       overwrite: replace a dataset written with other parameters (otherwise that is an error).
@@ -107,14 +101,24 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; expected one of {WORLDS}")
     sensor = get_sensor(sensor)
-    layout = LAYOUTS[world] if layout is None else layout
-    if layout not in ("kitti", "wild_places"):
-        raise ValueError(f"unknown layout {layout!r}; expected 'kitti' or 'wild_places'")
+    layout, env, version = _layout_options(LAYOUTS[world] if layout is None else layout, env, wild_places_version)
     root = pathlib.Path(out) / f"{world}_{sensor.name}"
+    # Options beyond the two original layouts enter the hash (and meta.json) only when chosen.
+    extra = {}
+    if layout == "wild_places":
+        extra.update({"env": env} if env != "Forest" else {})
+        extra.update({"wild_places_version": version} if version != "v2" else {})
+    if extra or layout not in ("kitti", "wild_places"):
+        extra["layout_version"] = LAYOUT_VERSION
+    writer = make_layout(layout, root, runs, env=env, version=version, regions_file=bool(extra))
+    own = DATASET_SENSORS[layout]
+    if sensor.name in SENSORS and sensor.name != own:
+        log.warning("%s layout written with the %s sensor; the real dataset was recorded with %s", layout,
+                    sensor.name, own)
     route_length = float(route_length_for(scans_per_run) if route_length is None else route_length)
     params = {"version": GENERATOR_VERSION, "world": world, "sensor": dataclasses.asdict(sensor),
               "runs": int(runs), "scans_per_run": int(scans_per_run), "seed": int(seed), "layout": layout,
-              "config": dataclasses.asdict(config), "route_length": route_length}
+              "config": dataclasses.asdict(config), "route_length": route_length, **extra}
     digest = params_hash(params)
     meta_path = root / "meta.json"
     if meta_path.exists():
@@ -137,8 +141,9 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
     meta = {"world": world, "sensor": sensor.name, "seed": int(seed), "runs": int(runs),
             "scans_per_run": int(scans_per_run), "test_regions": held_out_regions(w, scans_per_run),
             "params_hash": digest, "layout": layout, "generator_version": GENERATOR_VERSION, "complete": False}
+    if extra:
+        meta.update(extra, run_names=writer.run_names)
     writers.atomic_write(meta_path, json.dumps(meta, indent=1).encode())
-    writer = _KittiWriter(root) if layout == "kitti" else _WildPlacesWriter(root)
     base_key = jax.random.key(seed)
     counts = []
     with tqdm(total=runs * scans_per_run, disable=not progress, desc=root.name, unit="scan") as bar:
@@ -152,10 +157,11 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
                 run_key = jax.random.fold_in(base_key, r)
                 keys = (jax.random.fold_in(run_key, i) for i in todo)
                 for i, scan in zip(todo, caster.cast_many((run.poses[i] for i in todo), keys)):
-                    writer.write_scan(paths[i], scan.points())
+                    writer.write_scan(paths[i], scan)
                     bar.update(1)
             writer.finish_run(r, run)
             counts.extend(writer.count_points(p) for p in paths)
+    writer.finish(meta["test_regions"])
     counts = np.asarray(counts)
     meta["complete"] = True
     meta["points_per_scan"] = {"mean": float(counts.mean()), "min": int(counts.min()), "max": int(counts.max())}

@@ -1,4 +1,4 @@
-"""Writers of the on-disk layouts the synthetic datasets use (KITTI odometry, Wild-Places v2).
+"""Writers of the on-disk formats the synthetic datasets use (KITTI, MulRan, NCLT, ALITA, Wild-Places).
 
 Every file is written atomically (a hidden temporary beside it, then a rename), so an
 interrupted generation never leaves a truncated file under a final name and can resume by
@@ -7,6 +7,8 @@ skipping the files that exist. Readers live in `geoadapt_jax.io`; this module on
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import pathlib
 
@@ -81,11 +83,16 @@ def write_kitti_times(path: pathlib.Path, times: np.ndarray) -> None:
     atomic_write(path, "".join("%.6e\n" % t for t in times).encode("ascii"))
 
 
-def write_wild_places_poses(path: pathlib.Path, timestamps: np.ndarray, poses: np.ndarray) -> None:
-    """poses: [S, 4, 4] float64 T_world_sensor -> poses_aligned.csv (scalar-last quaternions)."""
+def write_wild_places_poses(path: pathlib.Path, timestamps: np.ndarray, poses: np.ndarray,
+                            time_column: str = "timestamp") -> None:
+    """poses: [S, 4, 4] float64 T_world_sensor, timestamps: [S] float64 seconds -> a pose CSV.
+
+    v2 ``poses_aligned.csv`` (``time_column="timestamp"``) or v3 ``submap_poses.csv``
+    (``time_column="%time"``): a header, then timestamp, x, y, z, qx, qy, qz, qw (scalar-last).
+    """
     poses = np.asarray(poses, np.float64)
     quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w
-    lines = ["timestamp,x,y,z,qx,qy,qz,qw"]
+    lines = [f"{time_column},x,y,z,qx,qy,qz,qw"]
     for t, p, q in zip(timestamps, poses[:, :3, 3], quat):
         lines.append("%.6f,%.6f,%.6f,%.6f,%.9f,%.9f,%.9f,%.9f" % (t, *p, *q))
     atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
@@ -93,3 +100,90 @@ def write_wild_places_poses(path: pathlib.Path, timestamps: np.ndarray, poses: n
 
 def wild_places_scan_name(timestamp: float) -> str:
     return "%.6f.pcd" % timestamp
+
+
+def wild_places_v3_scan_name(timestamp: float) -> str:
+    return "%.6f.bin" % timestamp
+
+
+def write_json(path: pathlib.Path, value) -> None:
+    """Any JSON-serialisable value, indented, atomically."""
+    atomic_write(path, (json.dumps(value, indent=1) + "\n").encode("ascii"))
+
+
+def write_mulran_poses(path: pathlib.Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
+    """MulRan ``global_pose.csv``: no header, 13 comma-separated columns a line.
+
+    stamps_ns: [S] int64 nanoseconds (written as integers: float64 cannot hold them exactly);
+    poses: [S, 4, 4] float64 T_world_base, written as the row-major 3x4 [R | t] (metres).
+    """
+    stamps_ns = np.asarray(stamps_ns)
+    poses = np.asarray(poses, np.float64)
+    if stamps_ns.dtype.kind not in "iu" or stamps_ns.ndim != 1 or poses.shape != (len(stamps_ns), 4, 4):
+        raise ValueError(f"{path}: expected integer stamps [S] and poses [S, 4, 4], got "
+                         f"{stamps_ns.dtype} {stamps_ns.shape} and {poses.shape}")
+    rows = poses[:, :3, :4].reshape(len(poses), 12)
+    lines = ["%d," % t + ",".join("%.9f" % v for v in row) for t, row in zip(stamps_ns.tolist(), rows)]
+    atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
+
+
+NCLT_SCALE, NCLT_OFFSET = 0.005, 100.0  # metres = raw * 0.005 - 100 (velodyne_sync records)
+NCLT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])
+
+
+def write_nclt_bin(path: pathlib.Path, xyz: np.ndarray, intensity: np.ndarray, laser: np.ndarray) -> int:
+    """NCLT ``velodyne_sync`` ``.bin``: 8-byte ``<HHHBB`` records (x, y, z, intensity, laser id).
+
+    xyz: [n, 3] metres in the Velodyne frame, quantised to 5 mm (raw = round((v + 100) / 0.005));
+    intensity: [n] in [0, 1], stored as round(255 * i); laser: [n] beam index 0..255.
+    Points outside the representable box [-100, 227.675] m on any axis are dropped.
+    Returns the number of points written.
+    """
+    xyz = np.asarray(xyz, np.float64)
+    intensity, laser = np.asarray(intensity, np.float64), np.asarray(laser)
+    n = xyz.shape[0] if xyz.ndim == 2 else -1
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or intensity.shape != (n,) or laser.shape != (n,):
+        raise ValueError(f"{path}: expected xyz [n, 3], intensity [n], laser [n], got "
+                         f"{xyz.shape}, {intensity.shape}, {laser.shape}")
+    if n and (laser.min() < 0 or laser.max() > 255):
+        raise ValueError(f"{path}: laser ids must fit a byte (0..255), saw {laser.min()}..{laser.max()}")
+    raw = np.round((xyz + NCLT_OFFSET) / NCLT_SCALE)
+    keep = np.all((raw >= 0) & (raw <= 65535), axis=1)
+    rec = np.zeros(int(keep.sum()), NCLT_DTYPE)
+    for c, name in enumerate("xyz"):
+        rec[name] = raw[keep, c].astype(np.uint16)
+    rec["i"] = np.clip(np.round(255.0 * intensity[keep]), 0, 255).astype(np.uint8)
+    rec["l"] = laser[keep].astype(np.uint8)
+    atomic_write(path, rec.tobytes())
+    return int(keep.sum())
+
+
+def write_nclt_groundtruth(path: pathlib.Path, utime: np.ndarray, xyz: np.ndarray, rpy: np.ndarray) -> None:
+    """NCLT ``groundtruth_<date>.csv``: no header; utime, x, y, z, roll, pitch, heading a line.
+
+    utime: [S] int64 microseconds; xyz: [S, 3] metres (NED); rpy: [S, 3] radians with
+    R = Rz(heading) Ry(pitch) Rx(roll). Non-finite rows are written as ``nan``, as in the real files.
+    """
+    utime = np.asarray(utime)
+    xyz, rpy = np.asarray(xyz, np.float64), np.asarray(rpy, np.float64)
+    if utime.dtype.kind not in "iu" or xyz.shape != (len(utime), 3) or rpy.shape != (len(utime), 3):
+        raise ValueError(f"{path}: expected integer utime [S], xyz [S, 3], rpy [S, 3], got "
+                         f"{utime.dtype} {utime.shape}, {xyz.shape}, {rpy.shape}")
+    vals = np.concatenate([xyz, rpy], axis=1)
+    lines = ["%d," % u + ",".join("%.9f" % v for v in row) for u, row in zip(utime.tolist(), vals)]
+    atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"))
+
+
+def write_alita_pose(path: pathlib.Path, pose: np.ndarray, timestamp: float) -> None:
+    """ALITA per-scan pose ``.npy``: [7] float64 x, y, z, roll, pitch, yaw, timestamp.
+
+    pose: [4, 4] float64 T_world_sensor; the angles are scipy's ``as_euler('xyz')`` (radians,
+    R = Rz(yaw) Ry(pitch) Rx(roll)); timestamp in seconds.
+    """
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"{path}: expected a [4, 4] pose, got {pose.shape}")
+    rpy = Rotation.from_matrix(pose[:3, :3]).as_euler("xyz")
+    buf = io.BytesIO()
+    np.save(buf, np.concatenate([pose[:3, 3], rpy, [float(timestamp)]]).astype(np.float64), allow_pickle=False)
+    atomic_write(path, buf.getvalue())
