@@ -65,7 +65,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.pretrain.update(dict(epochs=1, decay_epochs=(), steps_per_epoch=3, tuples_per_batch=2, num_corr=64,
                                num_neg=64, corr_icp=False, val_max_queries=10))
         c.gcc.update(dict(num_corr=64, epochs=1, max_anchors=20))
-        c.pseudo.update(dict(k=5, pair_chunk=16))
+        # The one-epoch GCC of this tiny run is far from calibrated (its betas lie around 0.2-0.3),
+        # so the thresholds sit inside that range: some candidates become pseudo-positives and the
+        # adaptation stage really runs (the test suite checks that it does).
+        c.pseudo.update(dict(k=5, pair_chunk=16, alpha_pos=0.28, alpha_neg=0.25))
         c.adapt.update(dict(epochs=1, decay_epochs=(), steps_per_epoch=2, tuples_per_batch=2))
         c.eval.update(dict(sgv_top_k=5))
         c.embed_batch = 8

@@ -72,3 +72,21 @@ def real_data():
     if not REAL_DATA.is_dir():
         pytest.skip(f"real scans not found at {REAL_DATA} (expected ../shared/data/real beside the repo)")
     return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """One real pipeline run of the ``:smoke`` config (every stage, about 1.5 min), shared by the
+    tests that need a workdir as the pipeline writes it: (config, workdir, results)."""
+    from experiments import synthetic_urban_to_forest
+    from geoadapt_jax import pipeline
+
+    tmp = tmp_path_factory.mktemp("smoke")
+    c = synthetic_urban_to_forest.get_config("smoke")
+    c.source.root = c.target.root = str(tmp / "data")
+    # The suite runs with 4 simulated devices; the mesh path is covered by test_distributed.py.
+    c.distributed.data_parallel = False
+    work = tmp / "work"
+    results = pipeline.run_experiment(c, work)
+    assert (work / "stages" / "adapt.json").is_file(), "the smoke run must adapt (see its pseudo thresholds)"
+    return c, work, results

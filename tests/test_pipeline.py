@@ -22,15 +22,6 @@ def _smoke(tmp_path):
     return c
 
 
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("smoke")
-    c = _smoke(tmp)
-    work = tmp / "work"
-    results = pipeline.run_experiment(c, work)
-    return c, work, results
-
-
 def test_every_stage_writes_its_outputs(smoke_run):
     _, work, results = smoke_run
     assert set(results["methods"]) == METHODS

@@ -725,7 +725,8 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     notes = []
     if want & {"adapt"} or ("evaluate" in want and run.done("adapt")):
         pair_labels = labels.to_pair_labels(len(target_view), negatives=str(resolve(config, "pseudo")["negatives"]))
-        usable = int(np.sum(~np.asarray(labels.excluded)))
+        # Anchors the batcher can use: a positive and a negative under the configured negatives rule.
+        usable = int(pair_labels.valid_anchors().size)
         tuples = int(resolve(config, "adapt")["tuples_per_batch"])
         if usable < tuples:
             msg = (f"adaptation skipped: only {usable} target anchors have both a pseudo-positive "
