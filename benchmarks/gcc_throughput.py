@@ -17,14 +17,26 @@ the same 50 pairs:
 Memory: XLA's temporary-buffer size of the compiled `score_pairs` call and the process's peak
 RSS growth over the run.
 
+The reuse table (`--tables reuse`) times what a user of the library writes against the internal
+path, on the same query and 50 candidates, interleaved:
+  * internal: `gcc.candidate_set_profiles` (the pipeline's per-query call; profiles + scores);
+  * reuse example: docs/gcc.md's `rerank` (section "Reuse"), executed from the Markdown as
+    written: top-k retrieval by a global descriptor, gather, `gcc.verify`, SGV re-ranking;
+  * primitives: docs/gcc.md's `sgv_one` (`match_features` -> `select_correspondences` ->
+    `sgv_score`) under `jit(vmap)`, the composition the documentation calls the research path.
+Per method: pairs/s, XLA temporary bytes of the compiled call and peak RSS growth while timing.
+
     .venv/bin/python benchmarks/gcc_throughput.py [--sizes 128,256,512,1024,4096] [--iters 5,10]
-        [--pairs 50] [--out benchmarks/results/gcc_throughput.md]
+        [--pairs 50] [--tables main,reuse] [--out benchmarks/results/gcc_throughput.md]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
+import pathlib
+import re
 import resource
 import sys
 import time
@@ -34,6 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from geoadapt_jax import gcc
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _memory import PeakRSS  # noqa: E402  (benchmarks/ is on sys.path)
+
+DOCS_GCC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "gcc.md"
 
 
 def _rss_peak_mib():
@@ -131,6 +148,96 @@ def torch_scorer(torch, params, cfg):
     return run
 
 
+def doc_reuse_namespace(names):
+    """Runs the Python blocks of docs/gcc.md's "Reuse" section, in order, on `names`.
+
+    Returns their namespace (with `rerank`, `verify_topk`, `sgv_one`, `SGV`): the benchmark times
+    the documented code itself, not a copy of it.
+    """
+    text = DOCS_GCC.read_text(encoding="utf-8")
+    m = re.search(r"^## Reuse\b.*?(?=^## )", text, flags=re.S | re.M)
+    if m is None:
+        raise SystemExit(f"no '## Reuse' section in {DOCS_GCC}")
+    blocks = re.findall(r"^```python\n(.*?)^```", m.group(0), flags=re.S | re.M)
+    ns = dict(names)
+    for b in blocks:
+        exec(compile(b, f"{DOCS_GCC}#Reuse", "exec"), ns)  # noqa: S102  (the documentation's own code)
+    for need in ("rerank", "sgv_one"):
+        if need not in ns:
+            raise SystemExit(f"docs/gcc.md 'Reuse' no longer defines {need!r}; update the benchmark")
+    return ns
+
+
+def _temp_mib(jitted, *args, **kw):
+    return jitted.lower(*args, **kw).compile().memory_analysis().temp_size_in_bytes / 2**20
+
+
+def reuse_rows(sizes, iters, p, rounds=3, budget_s=1.0):
+    """The reuse example and the primitives against the internal fast path, interleaved per N."""
+    rows = []
+    for n in sizes:
+        ba, bb = make_query_inputs(p, n)
+        qx, qf, qm = (jnp.asarray(ba[k][0]) for k in ("xyz", "feat", "mask"))
+        dx, df, dm = (jnp.asarray(bb[k]) for k in ("xyz", "feat", "mask"))
+        rng = np.random.default_rng(n)
+        db_global = jnp.asarray(rng.normal(size=(p, 8)), jnp.float32)
+        query_global = db_global[0] + 0.01
+        ns = doc_reuse_namespace({"query_xyz": qx, "query_feat": qf, "query_mask": qm, "db_xyz": dx, "db_feat": df,
+                                  "db_mask": dm, "query_global": query_global, "db_global": db_global})
+        query = {"xyz": qx[None], "feat": qf[None], "mask": qm[None]}
+        cands = {"xyz": dx[None], "feat": df[None], "mask": dm[None]}
+        for it in iters:
+            cfg = gcc.GCCConfig(num_corr=n, num_iters=it)
+            f_int = jax.jit(gcc.candidate_set_profiles, static_argnames="config")
+            f_reuse = ns["rerank"]
+            f_prim = jax.jit(jax.vmap(functools.partial(ns["sgv_one"], config=cfg), in_axes=(None, None, None, 0, 0, 0)))
+            methods = {
+                "internal": (lambda: f_int(query, cands, config=cfg)[1],
+                             _temp_mib(f_int, query, cands, config=cfg)),
+                "reuse": (lambda: f_reuse(qx, qf, qm, dx, df, dm, query_global, db_global, k=p, config=cfg)[1],
+                          _temp_mib(f_reuse, qx, qf, qm, dx, df, dm, query_global, db_global, k=p, config=cfg)),
+                "primitives": (lambda: f_prim(qx, qf, qm, dx, df, dm), _temp_mib(f_prim, qx, qf, qm, dx, df, dm)),
+            }
+            s_int = np.asarray(methods["internal"][0]())[0]
+            ranked, s_reuse = f_reuse(qx, qf, qm, dx, df, dm, query_global, db_global, k=p, config=cfg)
+            s_prim = np.asarray(methods["primitives"][0]())
+            back = np.empty(p, np.float32)
+            back[np.asarray(ranked)] = np.asarray(s_reuse)  # the reuse example returns scores in its ranked order
+            best = {k: float("inf") for k in methods}
+            rss = {k: 0.0 for k in methods}
+            for _ in range(rounds):  # interleaved: every method sees the same machine load
+                for k, (fn, _) in methods.items():
+                    with PeakRSS() as mem:
+                        best[k] = min(best[k], timeit(lambda: fn().block_until_ready(), 3, budget_s))
+                    rss[k] = max(rss[k], mem.delta)
+            row = {"N": n, "iters": it, **{f"{k}_pairs_s": p / best[k] for k in methods},
+                   **{f"{k}_temp_mib": methods[k][1] for k in methods}, **{f"{k}_rss_mib": rss[k] for k in methods},
+                   "reuse_vs_internal": best["internal"] / best["reuse"],
+                   "primitives_vs_internal": best["internal"] / best["primitives"],
+                   "reuse_diff": float(np.abs(back - s_int).max()), "primitives_diff": float(np.abs(s_prim - s_int).max())}
+            rows.append(row)
+            print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    return rows
+
+
+def reuse_table(rows):
+    lines = [
+        "| N | iters | internal pairs/s | reuse example pairs/s | reuse / internal | primitives pairs/s "
+        "| primitives / internal | XLA temp MiB: internal / reuse / primitives "
+        "| peak RSS growth MiB: internal / reuse / primitives | max abs score diff vs internal: reuse / primitives |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['N']} | {r['iters']} | {r['internal_pairs_s']:.0f} | {r['reuse_pairs_s']:.0f} | "
+            f"{r['reuse_vs_internal']:.2f}x | {r['primitives_pairs_s']:.0f} | {r['primitives_vs_internal']:.2f}x | "
+            f"{r['internal_temp_mib']:.1f} / {r['reuse_temp_mib']:.1f} / {r['primitives_temp_mib']:.1f} | "
+            f"{r['internal_rss_mib']:.0f} / {r['reuse_rss_mib']:.0f} / {r['primitives_rss_mib']:.0f} | "
+            f"{r['reuse_diff']:.1e} / {r['primitives_diff']:.1e} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="128,256,512,1024,4096")
@@ -138,10 +245,32 @@ def main(argv=None):
     ap.add_argument("--pairs", type=int, default=50)
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--torch-max-n", type=int, default=1024, help="skip the (slow) torch baseline above this N")
+    ap.add_argument("--tables", default="main,reuse", help="main (all methods), reuse (docs' reuse example)")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     iters = [int(s) for s in args.iters.split(",")]
+    tables = set(args.tables.split(","))
     p = args.pairs
+    if not tables <= {"main", "reuse"}:
+        raise SystemExit(f"--tables: expected a subset of main,reuse, got {args.tables}")
+    cmd = "  ".join(["", ".venv/bin/python benchmarks/gcc_throughput.py", *(argv if argv is not None else sys.argv[1:])])
+    if "main" not in tables:
+        rss0 = _rss_peak_mib()
+        rows = reuse_rows(sizes, iters, p)
+        table = reuse_table(rows)
+        print(table)
+        rss = _rss_peak_mib() - rss0
+        print(f"peak RSS growth over the run: {rss:.0f} MiB")
+        if args.out:
+            with open(args.out, "w", encoding="utf-8") as fh:
+                fh.write("# GCC throughput: the documented reuse example against the internal path\n\n")
+                fh.write(f"Command:\n\n```\n{cmd.strip()}\n```\n\n")
+                fh.write(f"One query against {p} candidates, N points per cloud = N correspondences, 16-d features; "
+                         f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores (shared); "
+                         f"load average at the end {os.getloadavg()[0]:.1f}.\n\n")
+                fh.write(table + "\n\n")
+                fh.write(f"Peak RSS growth over the whole run: {rss:.0f} MiB.\n")
+        return rows
     try:
         import torch
 
@@ -204,6 +333,7 @@ def main(argv=None):
             row["eig_speedup_vs_eigh"] = t_eigh / t_ev
             rows.append(row)
             print({k2: (round(v, 3) if isinstance(v, float) else v) for k2, v in row.items()}, flush=True)
+    reuse = reuse_rows(sizes, iters, p) if "reuse" in tables else []
     rss = _rss_peak_mib() - rss0
 
     lines = [
@@ -223,10 +353,11 @@ def main(argv=None):
             f"{r['ref_diff']:.1e} | {r['query_diff']:.1e} | {r.get('max_abs_diff', nan):.1e} |"
         )
     table = "\n".join(lines)
+    if reuse:
+        table += "\n\nThe documented reuse example (docs/gcc.md) against the internal path:\n\n" + reuse_table(reuse)
     print(table)
     print(f"peak RSS growth over the run: {rss:.0f} MiB (torch baseline included)")
     if args.out:
-        cmd = "  ".join(["", ".venv/bin/python benchmarks/gcc_throughput.py", *(argv if argv is not None else sys.argv[1:])])
         with open(args.out, "w", encoding="utf-8") as fh:
             fh.write("# GCC throughput (`gcc.score_pairs`)\n\n")
             fh.write(f"Command:\n\n```\n{cmd.strip()}\n```\n\n")

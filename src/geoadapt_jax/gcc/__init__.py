@@ -1,6 +1,8 @@
 """Geometric Consistency Classifier (GCC): spectral geometric verification as a JAX library.
 
 Pure functions, each usable under `jit`, `vmap` and `grad`; see docs/gcc.md for a guide.
+`verify` / `verify_batch` are the entry points for verifying candidates in other pipelines (the
+fast path); the one-pair primitives below them stay available for research.
 """
 
 from geoadapt_jax.gcc.batched import (
@@ -37,9 +39,12 @@ from geoadapt_jax.gcc.core import (
     select_correspondences,
     sgv_score,
 )
+from geoadapt_jax.gcc.verification import Inliers, Verification, verify, verify_batch
 
 __all__ = [
     "GCCConfig",
+    "Inliers",
+    "Verification",
     "auto_chunk_size",
     "candidate_logits",
     "candidate_set_profiles",
@@ -67,4 +72,6 @@ __all__ = [
     "select_correspondences",
     "sgv_score",
     "sgv_scores",
+    "verify",
+    "verify_batch",
 ]

@@ -25,6 +25,8 @@ the two against each other and the benchmark uses it as its baseline.
 `score_candidate_sets` / `candidate_set_profiles` take pairs as anchors and their candidates
 and, on the same route, do each anchor's share once (`_anchor_profiles`): its kept rows,
 features and pairwise lengths, and one matching product for several candidates at a time.
+`_candidate_set_outputs` returns everything those routes compute (scores, profiles, the
+unsorted eigenvector and the kept rows) for the public `gcc.verify` / `gcc.verify_batch`.
 """
 
 from __future__ import annotations
@@ -235,11 +237,14 @@ def _nearest_in_b(fa_rows, fb, mb):
     return _first_argmin_rows(_match_lhs(fb, mb) @ _match_rhs(fa_rows).T)
 
 
-def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False):
+def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False,
+                       with_inliers: bool = False, with_profile: bool = True):
     """`classifier.pair_profile` on the dense path, rearranged for speed (module docstring).
 
     Arguments and results as `classifier.pair_profile` (mask_a / mask_b are [Na] / [Nb] bool);
-    with_score=True also returns the SGV score v^T M v / N_valid (`pair_profile_and_score`).
+    with_score=True also returns the SGV score v^T M v / N_valid (`pair_profile_and_score`);
+    with_inliers=True then appends the unsorted eigenvector [K] (0 in empty slots) and the
+    kept rows of a and b ([K] int32 each, 0 in empty slots); with_profile as `_profile_from_rows`.
     """
     k = config.num_corr
     ma = jnp.asarray(mask_a, bool)
@@ -256,7 +261,10 @@ def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCC
     # [3, K] coordinate rows of the kept correspondences (padded points zeroed before gathering).
     ca = jnp.where(ma[:, None], xyz_a, 0.0).T[:, rows_a]
     cb = jnp.where(mb[:, None], xyz_b, 0.0).T[:, rows_b]
-    return _profile_from_rows(_lengths(ca), cb, corr_mask, config, with_score)
+    out = _profile_from_rows(_lengths(ca), cb, corr_mask, config, with_score, with_inliers, with_profile)
+    if with_inliers:
+        return (*out, rows_a, rows_b)
+    return out
 
 
 def _lengths(c):
@@ -268,8 +276,14 @@ def _lengths(c):
     return jnp.sqrt(sq + core._SQRT_EPS)
 
 
-def _profile_from_rows(len_a, cb, corr_mask, config: GCCConfig, with_score: bool):
-    """Profile (and SGV score) from a's pairwise lengths [K, K] and b's kept coordinates [3, K]."""
+def _profile_from_rows(len_a, cb, corr_mask, config: GCCConfig, with_score: bool, with_inliers: bool = False,
+                       with_profile: bool = True):
+    """Profile (and SGV score) from a's pairwise lengths [K, K] and b's kept coordinates [3, K].
+
+    Returns (profile [K], corr_mask [K]), then the score () with with_score, then the unsorted
+    eigenvector [K] with with_inliers. with_profile=False leaves the profile's scaling and sort
+    out (the first result is then the unsorted eigenvector: for callers that read only scores).
+    """
     diff = len_a - _lengths(cb)
     # No diagonal select: d_ii = sqrt(eps) on both sides, so m_ii = 1 exactly. No mask select:
     # the masks are applied to v below. m is exactly symmetric, so v @ m = m @ v.
@@ -285,17 +299,21 @@ def _profile_from_rows(len_a, cb, corr_mask, config: GCCConfig, with_score: bool
     e = lax.fori_loop(0, int(config.num_iters), lambda _, v: normalise((m @ v[:, None])[:, 0] * fm), fm)
     if int(config.num_iters) == 0:
         e = normalise(e)
+    raw = e
     if with_score:
         score = jnp.dot(e, (m @ e[:, None])[:, 0] * fm) / jnp.maximum(jnp.sum(fm), 1.0)
-    if config.scale:
+    if with_profile and config.scale:
         top = jnp.max(e)
         e = e / jnp.where(top > 0, top, 1.0)
         e = jnp.where(corr_mask, jnp.maximum(e, core.PROFILE_FLOOR), 0.0)
-    if config.sort:
+    if with_profile and config.sort:
         e = _sort_desc_nonneg(e)
+    out = (e, corr_mask)
     if with_score:
-        return e, corr_mask, score
-    return e, corr_mask
+        out = out + (score,)
+    if with_inliers:
+        out = out + (raw,)
+    return out
 
 
 def _shares_anchor_rows(config: GCCConfig) -> bool:
@@ -308,17 +326,20 @@ def _shares_anchor_rows(config: GCCConfig) -> bool:
 _MATCH_BYTES = 4 << 20
 
 
-def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool):
+def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool,
+                     with_inliers: bool = False, with_profile: bool = True):
     """Profiles of one anchor against K candidates, sharing the anchor's work -> per-pair results.
 
     Args:
       xyz_a, feat_a, mask_a: the anchor, [Na, 3], [Na, C], [Na] bool.
       xyz_b, feat_b, mask_b: its candidates, [K, Nb, 3], [K, Nb, C], [K, Nb] bool.
+      with_score, with_inliers, with_profile: as `_profile_from_rows` / `_fast_pair_profile`.
     Returns what `_fast_pair_profile` returns for each (anchor, candidate), stacked on a leading
-    K axis. Valid only when `_shares_anchor_rows(config)`: then the kept rows of the anchor are
-    the same for every candidate (a candidate with no valid point keeps none), so the anchor's
-    rows, features and pairwise lengths are computed once, and its features meet all the
-    candidates' in one [K Nb, C+1] x [C+1, num_corr] product per loop step instead of K small ones.
+    K axis (with with_inliers, the rows of a as [K, num_corr] too). Valid only when
+    `_shares_anchor_rows(config)`: then the kept rows of the anchor are the same for every
+    candidate (a candidate with no valid point keeps none), so the anchor's rows, features and
+    pairwise lengths are computed once, and its features meet all the candidates' in one
+    [K Nb, C+1] x [C+1, num_corr] product per loop step instead of K small ones.
     """
     k = config.num_corr
     ma = jnp.asarray(mask_a, bool)
@@ -341,9 +362,12 @@ def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCCo
 
     def one(xb, mbi, rb, cm):
         cb = jnp.where(mbi[:, None], xb, 0.0).T[:, rb]
-        return _profile_from_rows(len_a, cb, cm, config, with_score)
+        return _profile_from_rows(len_a, cb, cm, config, with_score, with_inliers, with_profile)
 
-    return chunked_vmap(one, (xyz_b, mb, rows_b, corr), auto_chunk_size(kk, k, nb, config))
+    out = chunked_vmap(one, (xyz_b, mb, rows_b, corr), auto_chunk_size(kk, k, nb, config))
+    if with_inliers:
+        return (*out, jnp.where(corr, rows_a[None, :], 0), rows_b)
+    return out
 
 
 def _check_batch(name, batch):
@@ -463,6 +487,62 @@ def _candidate_set_profiles(anchors, candidates, config: GCCConfig, with_score: 
         return out[0], (out[2] if with_score else jnp.zeros(out[0].shape[:1], out[0].dtype))
 
     return chunked_vmap(one_anchor, args, 1)
+
+
+def _pair_outputs(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_profile: bool):
+    """One pair -> (profile, corr_mask, score, eigenvector, rows_a, rows_b), any route.
+
+    The dense route is `_fast_pair_profile`; the matrix-free one (block_size) the one-pair
+    functions of `classifier.py`. with_profile=False: the first result is the raw eigenvector.
+    """
+    if config.block_size is None:
+        return _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config, with_score=True,
+                                  with_inliers=True, with_profile=with_profile)
+    e, corr_mask, score, rows_a, rows_b = classifier._pair_eigenvector(
+        xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    prof = core.inlier_profile(e, corr_mask, sort=config.sort, scale=config.scale) if with_profile else e
+    return prof, corr_mask, score, e, rows_a, rows_b
+
+
+def _candidate_set_outputs(anchors, candidates, config: GCCConfig, *, with_profile: bool = True):
+    """Everything the GCC computes for A anchors against K candidates each, on the fastest route.
+
+    Args:
+      anchors: {"xyz": [A, Na, 3] float32 metres, "feat": [A, Na, C] float32, "mask": [A, Na] bool}.
+      candidates: {"xyz": [A, K, Nb, 3], "feat": [A, K, Nb, C], "mask": [A, K, Nb]}.
+      config: GCCConfig (static).
+      with_profile: False leaves the profiles' scaling and sort out ("profiles" is then the raw
+        eigenvector), for callers that read only scores and inliers.
+
+    Returns a dict of [A, K, ...] arrays: "profiles" [.., num_corr] float32, "scores" [..]
+    float32 (SGV v^T M v / N_valid), "weights" [.., num_corr] float32 (the unsorted leading
+    eigenvector, 0 in empty slots), "rows_a" / "rows_b" [.., num_corr] int32 (kept rows of the
+    anchor and their matched rows of the candidate, 0 in empty slots) and "corr_mask"
+    [.., num_corr] bool. The rows and the eigenvector exist on every route anyway; returning
+    them costs only their copy out of the loop.
+
+    The shared-anchor route of `candidate_set_profiles` where it applies (dense, one-directional
+    "first"), the pair route otherwise; the same numbers either way within float32 rounding.
+    """
+    a = anchors["mask"].shape[0]
+    kk = candidates["mask"].shape[1]
+    keys = ("profiles", "corr_mask", "scores", "weights", "rows_a", "rows_b")
+    if not _shares_anchor_rows(config):
+        rep = [jnp.repeat(jnp.asarray(anchors[k]), kk, axis=0) for k in ("xyz", "feat", "mask")]
+        flat = [jnp.reshape(jnp.asarray(candidates[k]), (a * kk,) + candidates[k].shape[2:])
+                for k in ("xyz", "feat", "mask")]
+
+        def one(xa, fa, ma, xb, fb, mb):
+            return _pair_outputs(xa, fa, ma, xb, fb, mb, config, with_profile)
+
+        out = chunked_vmap(one, (*rep, *flat), auto_chunk_size(a * kk, rep[2].shape[1], flat[2].shape[1], config))
+        return {k: v.reshape((a, kk) + v.shape[1:]) for k, v in zip(keys, out)}
+    args = tuple(jnp.asarray(d[k]) for d in (anchors, candidates) for k in ("xyz", "feat", "mask"))
+
+    def one_anchor(xa, fa, ma, xb, fb, mb):
+        return _anchor_profiles(xa, fa, ma, xb, fb, mb, config, True, with_inliers=True, with_profile=with_profile)
+
+    return dict(zip(keys, chunked_vmap(one_anchor, args, 1)))
 
 
 def score_pairs_logits(params, batch_a, batch_b, config: GCCConfig):

@@ -144,7 +144,8 @@ def gcc_logit(params, profile, config: GCCConfig):
 
 
 def _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
-    """(leading eigenvector [K], corr_mask [K], SGV score v^T M v / N_valid) of one pair."""
+    """(leading eigenvector [K], corr_mask [K], SGV score v^T M v / N_valid, rows_a [K], rows_b [K])
+    of one pair (rows: kept rows of a and their matched rows of b, 0 in empty slots)."""
     idx, valid, d2 = core.match_features(
         feat_a, feat_b, mask_a, mask_b, mutual=config.mutual, block_size=config.block_size
     )
@@ -166,7 +167,7 @@ def _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCC
         e = core.leading_eigenvector(m, config.num_iters, corr_mask)
         me = m @ e
     count = jnp.maximum(jnp.sum(corr_mask), 1).astype(e.dtype)
-    return e, corr_mask, jnp.dot(e, me) / count
+    return e, corr_mask, jnp.dot(e, me) / count, rows_a, rows_b
 
 
 def pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
@@ -174,7 +175,7 @@ def pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config:
 
     Returns (profile [num_corr] float32, corr_mask [num_corr] bool, score () float32).
     """
-    e, corr_mask, score = _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    e, corr_mask, score, _, _ = _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
     return core.inlier_profile(e, corr_mask, sort=config.sort, scale=config.scale), corr_mask, score
 
 
