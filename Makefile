@@ -4,7 +4,7 @@ PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 WORKDIR ?= workdir/demo
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all rehearsal bench clean
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup.sh
 	bash scripts/setup.sh
@@ -13,6 +13,10 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m experiments.run --config=experiments/synthetic_urban_to_forest.py --workdir=$(WORKDIR)
+
+# The paper's eight configs on simulated data in their datasets' own layouts (about 30 min).
+rehearsal: $(STAMP)
+	$(PY) -m experiments.rehearsal
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
