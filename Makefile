@@ -14,7 +14,7 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m experiments.run --config=experiments/synthetic_urban_to_forest.py --workdir=$(WORKDIR)
 
-# The paper's eight configs on simulated data in their datasets' own layouts (about 30 min).
+# The paper's eight configs on simulated data in their datasets' own layouts (about 20 min).
 rehearsal: $(STAMP)
 	$(PY) -m experiments.rehearsal
 
