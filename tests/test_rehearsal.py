@@ -4,7 +4,7 @@ Each test generates the stand-ins with the real layout writers (``experiments.re
 ``python -m experiments.run`` with the rehearsal's schedule overrides, and checks that every stage
 completed and every method was evaluated on the target's own protocol. With two training steps
 the GCC is uncalibrated (its betas sit near 0.5), so the paper's 0.95 / 0.2 thresholds find no
-pseudo-label and adaptation would be skipped; these tests also set both thresholds to 0.5 so the
+pseudo-label and adaptation would be skipped; these tests also set the thresholds to 0.5 and 0.499 so the
 adaptation stage itself runs on each layout (``make rehearsal`` does not).
 """
 
@@ -32,7 +32,7 @@ def rehearsal_data(tmp_path_factory):
                          ids=[rehearsal.name_of(c, a) for c, a, _, _ in rehearsal.CONFIGS])
 def test_config_runs_end_to_end_on_its_layouts(config, arg, source, target, rehearsal_data, tmp_path):
     row = rehearsal.run_one(config, arg, source, target, tmp_path, rehearsal_data,
-                            extra=("--config.pseudo.alpha_pos=0.5", "--config.pseudo.alpha_neg=0.5"),
+                            extra=("--config.pseudo.alpha_pos=0.5", "--config.pseudo.alpha_neg=0.499"),
                             log=tmp_path / "run.log")
     log = (tmp_path / "run.log").read_text()
     assert row["returncode"] == 0, log[-4000:]
