@@ -146,7 +146,7 @@ def write_table(path: pathlib.Path, rows, argv) -> None:
         table(rows), "",
         "adapt '-': the stage was skipped with a note in the report, because with two training steps the GCC is "
         "uncalibrated (betas near 0.5) and no candidate reaches alpha_pos = 0.95; GeoAdapt then equals the source "
-        "model. tests/test_rehearsal.py also runs the adaptation stage on every layout (thresholds 0.5 and 0.499). Venman and "
+        "model. tests/test_rehearsal.py also runs the adaptation stage on every layout (a second pass with thresholds inside the uncalibrated GCC's band). Venman and "
         "Karawatha stand-ins are the same simulated forest under the two environments' names, so their rows agree.",
         "",
         f"Load average while the table was written: {', '.join(f'{x:.1f}' for x in os.getloadavg())} "

@@ -3,15 +3,19 @@
 Each test generates the stand-ins with the real layout writers (``experiments.rehearsal``), runs
 ``python -m experiments.run`` with the rehearsal's schedule overrides, and checks that every stage
 completed and every method was evaluated on the target's own protocol. With two training steps
-the GCC is uncalibrated (its betas sit near 0.5), so the paper's 0.95 / 0.2 thresholds find no
-pseudo-label and adaptation would be skipped; these tests also set the thresholds to 0.5 and 0.499 so the
-adaptation stage itself runs on each layout (``make rehearsal`` does not).
+the GCC is uncalibrated (its betas sit in a narrow band somewhere in 0.4-0.8), so the paper's 0.95 /
+0.2 thresholds find no pseudo-label and adaptation is skipped with a note. Each test then re-runs
+the same workdir with thresholds inside that band (the median over anchors of their best and of
+their worst candidate's beta), as a user re-labelling with other thresholds would: the
+pseudo-label stage runs again and the adaptation stage itself runs on each layout (``make
+rehearsal`` does not do this second pass).
 """
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from experiments import rehearsal
@@ -31,12 +35,21 @@ def rehearsal_data(tmp_path_factory):
 @pytest.mark.parametrize("config,arg,source,target", rehearsal.CONFIGS,
                          ids=[rehearsal.name_of(c, a) for c, a, _, _ in rehearsal.CONFIGS])
 def test_config_runs_end_to_end_on_its_layouts(config, arg, source, target, rehearsal_data, tmp_path):
-    row = rehearsal.run_one(config, arg, source, target, tmp_path, rehearsal_data,
-                            extra=("--config.pseudo.alpha_pos=0.5", "--config.pseudo.alpha_neg=0.499"),
-                            log=tmp_path / "run.log")
-    log = (tmp_path / "run.log").read_text()
-    assert row["returncode"] == 0, log[-4000:]
+    row = rehearsal.run_one(config, arg, source, target, tmp_path, rehearsal_data, log=tmp_path / "run.log")
+    assert row["returncode"] == 0, (tmp_path / "run.log").read_text()[-4000:]
     work = tmp_path / rehearsal.name_of(config, arg).replace(":", "_")
+    first = json.loads((work / "results.json").read_text())
+    assert set(first["methods"]) == METHODS and "adaptation skipped" in (work / "report.md").read_text()
+    # Second pass: thresholds inside the uncalibrated GCC's band, so that adaptation runs.
+    with np.load(work / "pseudo_labels.npz") as z:
+        betas = z["betas"]
+    hi, lo = float(np.median(betas.max(axis=1))), float(np.median(betas.min(axis=1)))
+    assert lo < hi
+    for stale in ("stages/pseudo_label.json", "stages/evaluate.json", "pseudo_labels.npz"):
+        (work / stale).unlink()
+    row = rehearsal.run_one(config, arg, source, target, tmp_path, rehearsal_data, log=tmp_path / "run2.log",
+                            extra=(f"--config.pseudo.alpha_pos={hi:.6f}", f"--config.pseudo.alpha_neg={lo:.6f}"))
+    assert row["returncode"] == 0, (tmp_path / "run2.log").read_text()[-4000:]
     results = json.loads((work / "results.json").read_text())
     assert set(results["methods"]) == METHODS
     for m, rec in results["methods"].items():
