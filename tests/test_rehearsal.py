@@ -5,8 +5,8 @@ Each test generates the stand-ins with the real layout writers (``experiments.re
 completed and every method was evaluated on the target's own protocol. With two training steps
 the GCC is uncalibrated (its betas sit in a narrow band somewhere in 0.4-0.8), so the paper's 0.95 /
 0.2 thresholds find no pseudo-label and adaptation is skipped with a note. Each test then re-runs
-the same workdir with thresholds inside that band (the median over anchors of their best and of
-their worst candidate's beta), as a user re-labelling with other thresholds would: the
+the same workdir with thresholds inside that band (``_band_thresholds``), as a user re-labelling
+with other thresholds would: the
 pseudo-label stage runs again and the adaptation stage itself runs on each layout (``make
 rehearsal`` does not do this second pass).
 """
@@ -26,6 +26,17 @@ PROTOCOL = {"alita": ("inter_sequence", 5.0), "nclt": ("inter_sequence", 3.0),
             "wild_venman": ("inter_sequence", 3.0), "wild_karawatha": ("inter_sequence", 3.0)}
 
 
+def _band_thresholds(betas: np.ndarray) -> tuple[float, float]:
+    """(alpha_neg, alpha_pos) inside the betas' band that give the most anchors both a positive
+    and a negative: alpha_neg = the beta t inside most anchors' [min, max) ranges, alpha_pos =
+    the next larger beta."""
+    mins, maxs, values = betas.min(axis=1), betas.max(axis=1), np.unique(betas)
+    counts = [int(np.sum((mins <= t) & (maxs > t))) for t in values[:-1]]
+    i = int(np.argmax(counts))
+    assert counts[i] >= 8, f"no threshold gives a batch of 8 anchors (best {counts[i]})"
+    return float(values[i]), float(values[i + 1])
+
+
 @pytest.fixture(scope="session")
 def rehearsal_data(tmp_path_factory):
     return tmp_path_factory.mktemp("rehearsal_data")
@@ -43,12 +54,11 @@ def test_config_runs_end_to_end_on_its_layouts(config, arg, source, target, rehe
     # Second pass: thresholds inside the uncalibrated GCC's band, so that adaptation runs.
     with np.load(work / "pseudo_labels.npz") as z:
         betas = z["betas"]
-    hi, lo = float(np.median(betas.max(axis=1))), float(np.median(betas.min(axis=1)))
-    assert lo < hi
+    lo, hi = _band_thresholds(betas)
     for stale in ("stages/pseudo_label.json", "stages/evaluate.json", "pseudo_labels.npz"):
         (work / stale).unlink()
     row = rehearsal.run_one(config, arg, source, target, tmp_path, rehearsal_data, log=tmp_path / "run2.log",
-                            extra=(f"--config.pseudo.alpha_pos={hi:.6f}", f"--config.pseudo.alpha_neg={lo:.6f}"))
+                            extra=(f"--config.pseudo.alpha_pos={hi!r}", f"--config.pseudo.alpha_neg={lo!r}"))
     assert row["returncode"] == 0, (tmp_path / "run2.log").read_text()[-4000:]
     results = json.loads((work / "results.json").read_text())
     assert set(results["methods"]) == METHODS
