@@ -13,6 +13,8 @@ checkpoint after a kill. This file only parses flags; the work is in
 
 from __future__ import annotations
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -29,11 +31,18 @@ def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     from geoadapt_jax import pipeline
+    from geoadapt_jax.atomic import WriteError
+    from geoadapt_jax.locking import FolderBusyError
 
     config = _CONFIG.value
     workdir = _WORKDIR.value or f"workdir/{config.experiment}"
     stages = _STAGES.value.split(",") if _STAGES.value else None
-    pipeline.run_experiment(config, workdir, stages=stages)
+    try:
+        pipeline.run_experiment(config, workdir, stages=stages)
+    except (FolderBusyError, WriteError) as exc:
+        # A workdir in use, a full or read-only disk: one line, no traceback (earlier outputs stand).
+        print(f"experiments.run: {exc}", file=sys.stderr, flush=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

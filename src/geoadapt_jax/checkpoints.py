@@ -1,11 +1,14 @@
 """Self-describing model bundles: weights + everything needed to use them on new data.
 
-A bundle is one folder written by `train.CheckpointManager` (orbax, atomic per step):
+A bundle is one folder written by `train.CheckpointManager` (orbax, atomic per step, with a
+sha256 manifest per step that loading verifies: a damaged step is reported and an older intact
+one loaded, or loading stops with a message naming the damaged file):
 
     BUNDLE/config.json      {"kind": "geoadapt_bundle", "model": ModelConfig fields,
                              "preprocess": PreprocessConfig fields, "gcc": GCCConfig fields or
                              null, "package_version", "meta": free-form provenance}
     BUNDLE/0/state/...      {"model": model params, "gcc": GCC params or {}}
+    BUNDLE/checksums/0.json sha256 of every file of step 0
 
 `load_bundle` rebuilds the configs from config.json, derives the parameter template from them
 with `jax.eval_shape` (nothing is allocated before the restore) and returns a `Bundle`. It also
@@ -130,11 +133,17 @@ def _abstract_gcc(gcc_cfg: GCCConfig):
 
 
 def _restore(directory: str, template):
+    # A reader: a damaged newest step is reported and an older intact one used; nothing is moved.
     mgr = CheckpointManager(directory)
     try:
         out = mgr.restore_latest(template)
     finally:
         mgr.close()
+    if out is None and mgr.damaged:
+        from geoadapt_jax.io import DataFormatError
+
+        raise DataFormatError(f"checkpoint {directory}: no intact step to load; "
+                              + "; ".join(f"step {s}: {why}" for s, why in mgr.damaged))
     if out is None:
         raise FileNotFoundError(f"{directory}: {META_FILE} is there but no complete checkpoint step (interrupted save?)")
     return out[0]

@@ -6,9 +6,11 @@ empty clouds and its filler rows dropped on the host.
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 from tqdm.auto import tqdm
+
+from geoadapt_jax import faults
 
 
 def embed_clouds(params, model_cfg, dataset, indices, preprocess_cfg, *, batch_size: int = 16, seed: int = 0,
@@ -46,6 +48,7 @@ def embed_clouds(params, model_cfg, dataset, indices, preprocess_cfg, *, batch_s
                 out["xyz"].append(np.asarray(b["xyz"])[keep])
                 out["mask"].append(np.asarray(b["mask"])[keep])
             bar.update(int(keep.sum()))
+            faults.point("embed:batch")
     bar.close()
     result = {}
     for k, v in out.items():

@@ -24,24 +24,16 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from geoadapt_jax import atomic, faults
+
 log = logging.getLogger("geoadapt_jax.pipeline")
 
 ALL_STAGES = ("pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate")
 
 
 # ------------------------------------------------------------------------------------ helpers
-def _atomic_bytes(path: pathlib.Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _write_json(path: pathlib.Path, obj: Any) -> None:
-    _atomic_bytes(path, (json.dumps(obj, indent=2, default=_jsonable) + "\n").encode())
+    atomic.write_json(path, obj, indent=2, default=_jsonable)
 
 
 def _jsonable(x):
@@ -60,15 +52,28 @@ def save_params(path: pathlib.Path, params) -> None:
     """Writes a parameter pytree as flax msgpack, atomically."""
     from flax import serialization
 
-    _atomic_bytes(path, serialization.msgpack_serialize(jax_to_numpy(params)))
+    atomic.write_bytes(path, serialization.msgpack_serialize(jax_to_numpy(params)))
 
 
 def load_params(path: pathlib.Path):
-    """Reads a parameter pytree written by :func:`save_params` (nested dicts of numpy arrays)."""
+    """Reads a parameter pytree written by :func:`save_params` (nested dicts of numpy arrays).
+
+    Raises DataFormatError naming the file when it does not decode (truncated, damaged).
+    """
     from flax import serialization
 
+    from geoadapt_jax.io import DataFormatError
+
     with open(path, "rb") as f:
-        return serialization.msgpack_restore(f.read())
+        data = f.read()
+    try:
+        tree = serialization.msgpack_restore(data)
+    except Exception as e:  # msgpack raises several unrelated types on damaged input
+        raise DataFormatError(f"{path}: expected parameters written by save_params, could not decode "
+                              f"{len(data)} bytes ({type(e).__name__}: {e})") from e
+    if not isinstance(tree, dict):
+        raise DataFormatError(f"{path}: expected a parameter tree (a mapping), decoded a {type(tree).__name__}")
+    return tree
 
 
 def jax_to_numpy(tree):
@@ -171,20 +176,114 @@ def _configs(config):
 
 
 class Run:
-    """Book-keeping of one experiment run in a workdir: markers, timings, params files."""
+    """Book-keeping of one experiment run in a workdir: the lock, markers, timings, params files.
 
-    def __init__(self, workdir):
+    Taking a ``Run`` takes the workdir's lock (``locking.FolderLock``): a second process on the
+    same workdir stops with ``locking.FolderBusyError`` naming the holder; the lock of a killed
+    process is taken over. Release it with ``close()`` (or use the Run as a context manager).
+    ``lock=False`` is for the processes of a multi-host run other than the first, which write
+    their own files under the lock process 0 holds.
+
+    A stage marker ``stages/<stage>.json`` is written after the stage's outputs and records the
+    sha256 of each of them and of the files it was computed from. ``done(stage)`` trusts a marker
+    only while every one of those files still has its recorded checksum; otherwise it says which
+    file is missing, damaged or changed, and the stage runs again (resuming from its newest
+    intact checkpoint, so a completed stage recomputes its outputs in seconds).
+    """
+
+    def __init__(self, workdir, lock: bool = True):
+        from geoadapt_jax import locking
+
         self.workdir = pathlib.Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
+        self._lock = locking.FolderLock(self.workdir, "workdir").acquire() if lock else None
         (self.workdir / "stages").mkdir(exist_ok=True)
         (self.workdir / "params").mkdir(exist_ok=True)
+        if lock:
+            # Half-written files of a killed run (never under a final name): safe to remove under the lock.
+            for d in [self.workdir, *(q for q in self.workdir.rglob("*") if q.is_dir())]:
+                atomic.remove_stale_temps(d)
 
-    def done(self, stage: str) -> dict | None:
+    def close(self) -> None:
+        """Releases the workdir's lock."""
+        if self._lock is not None:
+            self._lock.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _rel(self, path) -> str:
+        path = pathlib.Path(path)
+        try:
+            return str(path.resolve().relative_to(self.workdir.resolve()))
+        except ValueError:
+            return str(path)
+
+    def digest(self, path) -> str | None:
+        """sha256 of a file (relative paths are under the workdir); None when it does not exist."""
+        path = self.workdir / path
+        return atomic.sha256_file(path) if path.is_file() else None
+
+    def done(self, stage: str, inputs: dict | None = None) -> dict | None:
+        """The stage's marker if the stage completed and its outputs are intact, else None.
+
+        inputs: {name: sha256} of what the stage is computed from now (see ``mark``); a marker
+        recorded from other inputs is not trusted either.
+        """
         p = self.workdir / "stages" / f"{stage}.json"
-        return json.loads(p.read_text()) if p.is_file() else None
+        if not p.is_file():
+            return None
+        try:
+            marker = json.loads(p.read_text())
+            if not isinstance(marker, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as e:
+            _say(f"WARNING stage {stage}: its marker {p} is unreadable ({e}); running the stage again")
+            return None
+        outputs = marker.get("outputs")
+        if outputs is None:
+            return marker  # a marker written before outputs were recorded: trusted as it was then
+        for rel, digest in outputs.items():
+            f = self.workdir / rel
+            problem = None
+            if not f.is_file():
+                problem = "is missing"
+            elif atomic.sha256_file(f) != digest:
+                problem = "does not match the checksum its stage recorded (damaged or changed since)"
+            if problem:
+                _say(f"WARNING stage {stage}: its output {f} {problem}; running the stage again")
+                return None
+        for name, digest in (inputs or {}).items():
+            was = (marker.get("inputs") or {}).get(name)
+            if was is not None and was != digest:
+                _say(f"WARNING stage {stage}: it was computed from another {name} than the one there now; "
+                     f"running the stage again")
+                self.discard_checkpoints(stage)
+                return None
+        return marker
 
-    def mark(self, stage: str, seconds: float, **info) -> None:
-        _write_json(self.workdir / "stages" / f"{stage}.json", {"stage": stage, "seconds": seconds, **info})
+    def marked(self, stage: str) -> bool:
+        """Whether the stage has a marker file (it completed once; ``done`` says if it still holds)."""
+        return (self.workdir / "stages" / f"{stage}.json").is_file()
+
+    def discard_checkpoints(self, stage: str) -> None:
+        """Moves checkpoints/<stage> aside (its steps were trained from other inputs)."""
+        ck = self.workdir / "checkpoints" / stage
+        if ck.is_dir():
+            aside = ck.with_name(f"{stage}.stale.{int(time.time())}")
+            os.replace(ck, aside)
+            _say(f"  its checkpoints were moved to {aside}")
+
+    def mark(self, stage: str, seconds: float, outputs=(), inputs: dict | None = None, **info) -> None:
+        """Writes the stage's marker, with the sha256 of each output file (paths) and the inputs
+        ({name: sha256}) it was computed from."""
+        digests = {self._rel(o): atomic.sha256_file(o) for o in outputs}
+        _write_json(self.workdir / "stages" / f"{stage}.json",
+                    {"stage": stage, "seconds": seconds, **info, "outputs": digests, "inputs": dict(inputs or {})})
+        faults.point(f"stage-done:{stage}")
 
     def params_path(self, name: str) -> pathlib.Path:
         return self.workdir / "params" / f"{name}.msgpack"
@@ -192,13 +291,52 @@ class Run:
     def timings(self) -> dict:
         out = {}
         for p in sorted((self.workdir / "stages").glob("*.json")):
-            d = json.loads(p.read_text())
-            out[d["stage"]] = round(float(d["seconds"]), 1)
+            try:
+                d = json.loads(p.read_text())
+                out[d["stage"]] = round(float(d["seconds"]), 1)
+            except (OSError, ValueError, KeyError, TypeError):
+                continue  # an unreadable marker is reported by done()
         return out
 
 
+def _report_nonfinite(stage: str, tally) -> dict:
+    """Says how many non-finite points the readers dropped during a stage; returns the counts."""
+    s = tally.summary()
+    if s["points"]:
+        worst = ", ".join(f"{p} ({n})" for p, n in tally.largest(3))
+        _say(f"  WARNING stage {stage}: dropped {s['points']} non-finite points in {s['files']} scan files "
+             f"(most: {worst})")
+    return s
+
+
 # ----------------------------------------------------------------------------------- stages
+def tree_digest(tree) -> str:
+    """sha256 of a pytree's structure and leaf values (dtype, shape and bytes of every leaf, in
+    path order): what a stage marker records of the parameters a stage was computed from."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    for path, leaf in leaves:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _read_json(path: pathlib.Path) -> dict:
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        return {}
+
+
 def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
+    from geoadapt_jax import io
     from geoadapt_jax.train import run_pretrain
 
     if run.done("pretrain"):
@@ -206,19 +344,20 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     from geoadapt_jax.train.config import resolve
 
     _say(f"stage pretrain: {len(source_train)} source scans, {resolve(config, 'pretrain')['epochs']} epochs")
+    faults.point("stage-start:pretrain")
     t0 = time.perf_counter()
-    # Host copies: the training steps donate their state, so device buffers handed to a later
-    # stage could be consumed by it.
-    params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir),
-                                       mesh=mesh))
+    with io.count_nonfinite() as tally:
+        # Host copies: the training steps donate their state, so device buffers handed to a later
+        # stage could be consumed by it.
+        params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir),
+                                           mesh=mesh))
     save_params(run.params_path("pretrain"), params)
-    val = {}
     vp = run.workdir / "pretrain_val.json"
-    if vp.is_file():
-        val = json.loads(vp.read_text())
-    run.mark("pretrain", time.perf_counter() - t0, validation=val,
-             config={k: resolved_sections(config)[k] for k in ("pretrain", "model", "augment")},
-             preprocess=resolved_sections(config)["preprocess"]["source"])
+    val = _read_json(vp)
+    run.mark("pretrain", time.perf_counter() - t0, outputs=[run.params_path("pretrain")] + ([vp] if val else []),
+             validation=val, config={k: resolved_sections(config)[k] for k in ("pretrain", "model", "augment")},
+             preprocess=resolved_sections(config)["preprocess"]["source"],
+             nonfinite_points=_report_nonfinite("pretrain", tally))
     if val:
         _say("  source validation (held-out run, 3 m): untrained R@1 {:.1f}  ->  trained R@1 {:.1f}".format(
             val.get("untrained", {}).get("R@1", float("nan")), val.get("trained", {}).get("R@1", float("nan"))))
@@ -226,21 +365,24 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
 
 
 def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None):
+    from geoadapt_jax import io
     from geoadapt_jax.train.gcc_stage import run_gcc_training
 
-    if run.done("gcc"):
+    inputs = {"model params": tree_digest(model_params)}
+    if run.done("gcc", inputs):
         return load_params(run.params_path("gcc"))
     _say("stage gcc: training the Geometric Consistency Classifier on source pairs (encoder frozen)")
+    faults.point("stage-start:gcc")
     t0 = time.perf_counter()
-    gcc_params = jax_to_numpy(run_gcc_training(stage_config(config, "source"), model_params, model_cfg,
-                                               source_train, str(run.workdir), mesh=mesh))
+    with io.count_nonfinite() as tally:
+        gcc_params = jax_to_numpy(run_gcc_training(stage_config(config, "source"), model_params, model_cfg,
+                                                   source_train, str(run.workdir), mesh=mesh))
     save_params(run.params_path("gcc"), gcc_params)
-    val = {}
     vp = run.workdir / "gcc_val.json"
-    if vp.is_file():
-        val = json.loads(vp.read_text())
-    run.mark("gcc", time.perf_counter() - t0, validation=val, config={"gcc": resolved_sections(config)["gcc"]},
-             candidates=val.get("candidates"))
+    val = _read_json(vp)
+    run.mark("gcc", time.perf_counter() - t0, outputs=[run.params_path("gcc")] + ([vp] if val else []), inputs=inputs,
+             validation=val, config={"gcc": resolved_sections(config)["gcc"]}, candidates=val.get("candidates"),
+             nonfinite_points=_report_nonfinite("gcc", tally))
     return gcc_params
 
 
@@ -252,20 +394,23 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     """
     import jax
 
-    from geoadapt_jax import distributed
+    from geoadapt_jax import distributed, io
     from geoadapt_jax import pseudo_labels as pl
     from geoadapt_jax.embedding import embed_clouds
 
     out = run.workdir / "pseudo_labels.npz"
-    if run.done("pseudo_label") and out.is_file():
+    inputs = {"model params": tree_digest(model_params), "gcc params": tree_digest(gcc_params)}
+    if run.done("pseudo_label", inputs):
         return pl.PseudoLabels.load(out)
     from geoadapt_jax.train.config import resolve
 
     p = resolve(config, "pseudo")
     _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p['k']} candidates each")
+    faults.point("stage-start:pseudo_label")
     t0 = time.perf_counter()
-    emb = embed_clouds(model_params, model_cfg, target_view, np.arange(len(target_view)), pre_cfg,
-                       batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
+    with io.count_nonfinite() as tally:
+        emb = embed_clouds(model_params, model_cfg, target_view, np.arange(len(target_view)), pre_cfg,
+                           batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
     if jax.process_count() > 1:
         # Each process scores its own anchors and writes a part; process 0 merges them.
         distributed.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
@@ -283,24 +428,30 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
                                            alpha_neg=float(p["alpha_neg"]), pair_chunk=int(p["pair_chunk"]),
                                            progress=True, mesh=mesh)
         labels.save(out)
-    run.mark("pseudo_label", time.perf_counter() - t0, config={"pseudo": {k: p[k] for k in p}})
+    run.mark("pseudo_label", time.perf_counter() - t0, outputs=[out], inputs=inputs,
+             config={"pseudo": {k: p[k] for k in p}}, nonfinite_points=_report_nonfinite("pseudo_label", tally))
     return labels
 
 
 def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None):
     """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view)."""
+    from geoadapt_jax import io
     from geoadapt_jax.train import run_adapt
 
-    if run.done(name):
+    inputs = {"initial params": tree_digest(init_params), "labels": labels.fingerprint()}
+    if run.done(name, inputs):
         return load_params(run.params_path(name))
     from geoadapt_jax.train.config import resolve
 
     _say(f"stage {name}: re-training on {len(target_view)} target clouds, {resolve(config, 'adapt')['epochs']} epochs")
+    faults.point(f"stage-start:{name}")
     t0 = time.perf_counter()
-    params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
-                                    str(run.workdir), name=name, mesh=mesh))
+    with io.count_nonfinite() as tally:
+        params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
+                                        str(run.workdir), name=name, mesh=mesh))
     save_params(run.params_path(name), params)
-    run.mark(name, time.perf_counter() - t0, config={"adapt": resolved_sections(config)["adapt"]})
+    run.mark(name, time.perf_counter() - t0, outputs=[run.params_path(name)], inputs=inputs,
+             config={"adapt": resolved_sections(config)["adapt"]}, nonfinite_points=_report_nonfinite(name, tally))
     return params
 
 
@@ -486,12 +637,14 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
                    labels=None, notes=()):
     """Evaluates every method on the target's evaluation protocol and writes the report."""
     from geoadapt_jax import eval as ev
+    from geoadapt_jax import io, report
     from geoadapt_jax import pseudo_labels as pl
-    from geoadapt_jax import report
     from geoadapt_jax.embedding import embed_clouds
     from geoadapt_jax.train.config import resolve
 
+    faults.point("stage-start:evaluate")
     t0 = time.perf_counter()
+    tally = io.count_nonfinite().start()
     e = resolve(config, "eval")
     proto = eval_protocol(target, config)
     rows, pos = proto.rows, proto.positions
@@ -508,6 +661,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
             curves[name] = (c.precision, c.recall)
         _say(f"  {name:16s} R@1 {r['R@1']:6.2f}  R@5 {r['R@5']:6.2f}  R@1% {r['R@1%']:6.2f}"
              + (f"  F1max {r['F1max']:.3f}" if "F1max" in r else ""))
+        faults.point(f"evaluate:{name}")
 
     emb = {}
     for name, params in methods_params.items():
@@ -586,7 +740,11 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     if ablation_path.is_file():
         extras["ablation"] = json.loads(ablation_path.read_text())
 
-    run.mark("evaluate", time.perf_counter() - t0, config={"eval": e}, protocol=proto.kind)
+    tally.stop()
+    nonfinite = _report_nonfinite("evaluate", tally)
+    # The marker is written after the report, so it is never there without results.json; this
+    # run's evaluate time enters results.json before its marker exists.
+    seconds = time.perf_counter() - t0
     results = {
         "experiment": config.experiment,
         "source": config.source.name,
@@ -596,10 +754,13 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
                      "time_window_s": proto.time_window if proto.kind == "intra_sequence" else None},
         "methods": methods,
         "pseudo_labels": stats,
-        "timings_s": run.timings(),
+        "timings_s": {**run.timings(), "evaluate": round(seconds, 1)},
+        "nonfinite_points": nonfinite,
         "config": resolved_sections(config),
     }
     paths = report.write_report(run.workdir, results, extras)
+    run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]], config={"eval": e},
+             protocol=proto.kind, nonfinite_points=nonfinite)
     return results, paths
 
 
@@ -675,8 +836,6 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     """Runs the configured stages of one experiment in ``workdir``; returns results (or None
     when ``evaluate`` is not among the stages)."""
     from geoadapt_jax import distributed
-    from geoadapt_jax.data.mining import mine_pairs
-    from geoadapt_jax.train.config import resolve
 
     stages = list(stages or [s.strip() for s in str(config.stages).split(",") if s.strip()])
     unknown = sorted(set(stages) - set(ALL_STAGES))
@@ -687,7 +846,15 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     import jax
 
     mesh = distributed.make_mesh() if jax.device_count() > 1 and config.distributed.get("data_parallel", True) else None
-    run = Run(workdir)
+    # One writer per workdir: a second run on it stops here, naming the process that holds it.
+    with Run(workdir, lock=distributed.is_main_process()) as run:
+        return _run_stages(config, run, stages, mesh)
+
+
+def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
+    from geoadapt_jax.data.mining import mine_pairs
+    from geoadapt_jax.train.config import resolve
+
     t_start = time.perf_counter()
     model_cfg, pre, gcc_cfg = _configs(config)
     _write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
@@ -715,7 +882,9 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
     if want & {"gcc", "pseudo_label", "adapt", "evaluate"}:
         gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh)
     labels = None
-    if want & {"pseudo_label", "adapt"} or (want & {"evaluate"} and run.done("pseudo_label")):
+    # A stage that ran before (it has a marker) feeds the evaluation; its stage function
+    # verifies the marker and recomputes damaged outputs.
+    if want & {"pseudo_label", "adapt"} or (want & {"evaluate"} and run.marked("pseudo_label")):
         labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"],
                                     mesh)
         st = labels_summary(labels)
@@ -723,7 +892,7 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
              f"{st['excluded_anchors']} anchors excluded")
     methods = {"source_only": params} if "evaluate" in want else {}
     notes = []
-    if want & {"adapt"} or ("evaluate" in want and run.done("adapt")):
+    if want & {"adapt"} or ("evaluate" in want and run.marked("adapt")):
         pair_labels = labels.to_pair_labels(len(target_view), negatives=str(resolve(config, "pseudo")["negatives"]))
         # Anchors the batcher can use: a positive and a negative under the configured negatives rule.
         usable = int(pair_labels.valid_anchors().size)
@@ -737,7 +906,7 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
             methods["geoadapt"] = params
         else:
             methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh)
-    if "supervised" in want or ("evaluate" in want and run.done("supervised")):
+    if "supervised" in want or ("evaluate" in want and run.marked("supervised")):
         # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
         pr = resolve(config, "pretrain")
         gt = mine_pairs(target_train.positions(), float(pr["pos_radius"]), float(pr["neg_radius"]))

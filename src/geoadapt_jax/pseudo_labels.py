@@ -25,11 +25,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from geoadapt_jax import faults
 
 __all__ = [
     "PseudoLabels",
@@ -153,6 +154,7 @@ def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chun
             out = np.asarray(fn(gcc_params, anchors, cands, gcc_cfg), np.float32)
             beta[start:stop] = out[: stop - start]
             bar.update((stop - start) * k)
+            faults.point("pseudo-label:chunk")
     return beta
 
 
@@ -232,6 +234,7 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
             out = np.asarray(fn(gcc_params, batch_a, batch_b, gcc_cfg), np.float32)
             beta[start:stop] = out[: stop - start]
             bar.update(stop - start)
+            faults.point("pseudo-label:chunk")
     return beta.reshape(a_rows, k)
 
 
@@ -263,33 +266,51 @@ class PseudoLabels:
         return int(self.anchors.shape[0])
 
     def save(self, path) -> None:
-        """Write an .npz atomically (temporary file in the same folder, then os.replace)."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".pseudo_labels.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, anchors=self.anchors, candidates=self.candidates, betas=self.betas,
-                         positive=self.positive, negative=self.negative, excluded=self.excluded,
-                         alpha_pos=np.float64(self.alpha_pos), alpha_neg=np.float64(self.alpha_neg))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        """Write an .npz atomically (``atomic.write_bytes``: a temporary file beside it, then a rename)."""
+        import io
+
+        from geoadapt_jax import atomic
+
+        buf = io.BytesIO()
+        np.savez(buf, anchors=self.anchors, candidates=self.candidates, betas=self.betas,
+                 positive=self.positive, negative=self.negative, excluded=self.excluded,
+                 alpha_pos=np.float64(self.alpha_pos), alpha_neg=np.float64(self.alpha_neg))
+        atomic.write_bytes(path, buf.getvalue())
 
     @classmethod
     def load(cls, path) -> "PseudoLabels":
-        """Read labels written by ``save``; names the file and the missing field on failure."""
-        with np.load(os.fspath(path)) as z:
-            need = ("anchors", "candidates", "betas", "positive", "negative", "excluded", "alpha_pos", "alpha_neg")
-            missing = [n for n in need if n not in z.files]
-            if missing:
-                raise ValueError(f"{path}: not a pseudo-label file, missing {missing} (has {z.files})")
-            return cls(anchors=z["anchors"], candidates=z["candidates"], betas=z["betas"], positive=z["positive"],
-                       negative=z["negative"], excluded=z["excluded"], alpha_pos=float(z["alpha_pos"]),
-                       alpha_neg=float(z["alpha_neg"]))
+        """Read labels written by ``save``.
+
+        Raises DataFormatError naming the file when it is not such a file: truncated or damaged
+        (the zip's CRC-32 of every member is checked as it is read), a field missing, or fields
+        whose shapes disagree.
+        """
+        import zipfile
+
+        from geoadapt_jax.io import DataFormatError
+
+        need = ("anchors", "candidates", "betas", "positive", "negative", "excluded", "alpha_pos", "alpha_neg")
+        try:
+            with np.load(os.fspath(path), allow_pickle=False) as z:
+                missing = [n for n in need if n not in z.files]
+                if missing:
+                    raise DataFormatError(f"{path}: not a pseudo-label file, missing {missing} (has {z.files})")
+                arrays = {n: z[n] for n in need}
+        except DataFormatError:
+            raise
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+            if isinstance(e, FileNotFoundError):
+                raise
+            raise DataFormatError(f"{path}: expected a pseudo-label .npz written by PseudoLabels.save, could not read "
+                                  f"it (truncated or damaged: {type(e).__name__}: {e})") from e
+        s, k = arrays["candidates"].shape if arrays["candidates"].ndim == 2 else (-1, -1)
+        if s < 0 or any(arrays[n].shape != (s, k) for n in ("betas", "positive", "negative")) \
+                or arrays["anchors"].shape != (s,) or arrays["excluded"].shape != (s,):
+            raise DataFormatError(f"{path}: pseudo-label fields disagree in shape "
+                                  f"({ {n: arrays[n].shape for n in need[:6]} })")
+        return cls(anchors=arrays["anchors"], candidates=arrays["candidates"], betas=arrays["betas"],
+                   positive=arrays["positive"], negative=arrays["negative"], excluded=arrays["excluded"],
+                   alpha_pos=float(arrays["alpha_pos"]), alpha_neg=float(arrays["alpha_neg"]))
 
     def to_lists(self, num: int | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Positives and negatives of every anchor for training.

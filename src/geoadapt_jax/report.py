@@ -1,7 +1,7 @@
 """What a run leaves for people to read: results.json, report.md and plots/*.png.
 
 ``write_report(workdir, results, extras)`` writes ``results.json`` (schema in the design's
-ARCHITECTURE.md, written atomically) and ``report.md``: a table laid out like the paper's
+ARCHITECTURE.md) and ``report.md``: a table laid out like the paper's
 Tables II / III (rows = methods, R@1 / R@5 / R@1% per SOURCE->TARGET; with several runs an
 Average column), the pseudo-label statistics, the timings and the evaluation protocol. Plots
 are drawn from ``extras`` with the ``plot_*`` functions, which take plain arrays so a runner can
@@ -16,17 +16,16 @@ also call them directly:
   probability (leading-eigenvector value);
 * ``plot_ablation``: the sorting / scaling ablation (Table IV) as grouped bars.
 
-Matplotlib is used through ``matplotlib.figure.Figure`` (Agg canvas), never pyplot, so no global
-backend state is touched. Nothing here computes a metric.
+Every file is written atomically (``geoadapt_jax.atomic``), plots and report.md first and
+results.json last. Matplotlib is used through ``matplotlib.figure.Figure`` (Agg canvas), never
+pyplot, so no global backend state is touched. Nothing here computes a metric.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
@@ -108,16 +107,9 @@ def validate_results(results: dict) -> dict:
 
 
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from geoadapt_jax import atomic
+
+    atomic.write_text(path, text)
 
 
 def _fmt(v) -> str:
@@ -171,10 +163,16 @@ def _figure(ncols=1, width=5.0, height=4.0):
 
 
 def _save(fig, path) -> pathlib.Path:
+    import io as _io
+
+    from geoadapt_jax import atomic, faults
+
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path)
+    buf = _io.BytesIO()
+    fig.savefig(buf, format=path.suffix.lstrip(".").lower() or "png")
+    atomic.write_bytes(path, buf.getvalue())  # a killed run never leaves half a PNG under its name
+    faults.point(f"report-plot:{path.name}")
     return path
 
 
@@ -336,7 +334,6 @@ def write_report(workdir, results: dict, extras: dict | None = None) -> dict:
     workdir = pathlib.Path(workdir)
     clean = validate_results(results)
     res_path = workdir / "results.json"
-    _atomic_write_text(res_path, json.dumps(clean, indent=2, allow_nan=False) + "\n")
     plots = workdir / "plots"
     made = _plots_from_extras(extras, plots)
     # Link every plot in the folder (also those a runner drew itself).
@@ -375,4 +372,6 @@ def write_report(workdir, results: dict, extras: dict | None = None) -> dict:
         lines.append("")
     rep_path = workdir / "report.md"
     _atomic_write_text(rep_path, "\n".join(lines))
+    # results.json last: where it is new, the plots and report.md beside it are of the same run.
+    _atomic_write_text(res_path, json.dumps(clean, indent=2, allow_nan=False) + "\n")
     return {"results": res_path, "report": rep_path, "plots": pngs}

@@ -62,6 +62,22 @@ def _missing(dataset: str, looked_at, problem: str, layout: str, source: str) ->
     )
 
 
+def _refuse_unfinished(root: Path, dataset: str) -> None:
+    """A simulated dataset whose generation has not finished is never read as if it were whole."""
+    meta_file = root / "meta.json"
+    if not meta_file.is_file():
+        return
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError):
+        return  # not the generator's meta.json; the loader judges the folder
+    if isinstance(meta, dict) and "generator_version" in meta and meta.get("complete") is False:
+        raise DatasetNotFoundError(
+            f"{dataset}: {root} holds a simulated dataset whose generation has not finished ({meta_file} says "
+            f"complete: false; it was interrupted, or another process is still writing it). Run the experiment "
+            f"(or geoadapt_jax.data.synthetic.generate_dataset) again with the same settings to finish it.")
+
+
 def _files(d: Path, suffix: str) -> list[Path]:
     return [p for p in d.iterdir() if p.is_file() and p.suffix.lower() == suffix] if d.is_dir() else []
 
@@ -160,6 +176,7 @@ def load_kitti(root, sequences: Sequence[str | int] | None = None, name: str = "
     name, so a folder holding only some frames of a sequence works. Splits: {"train": all}.
     """
     root = Path(root)
+    _refuse_unfinished(root, "KITTI")
     missing: list[str] = []
     if sequences is None:
         seqs, missing = _present(
@@ -248,6 +265,7 @@ def load_mulran(root, sequences: Sequence[str] | None = None, max_dt: float = 0.
     T_world_lidar = T_world_base @ T_base_lidar. Splits: {"train": all}.
     """
     root = Path(root)
+    _refuse_unfinished(root, "MulRan")
     missing: list[str] = []
     if sequences is None:
         sequences, missing = _present("MulRan", MULRAN_SEQUENCES, lambda s: _mulran_dir(root, s) is not None,
@@ -311,6 +329,7 @@ def load_nclt(
     Velodyne frame) onto the world.
     """
     root = Path(root)
+    _refuse_unfinished(root, "NCLT")
     missing: list[str] = []
     has = lambda d: (root / d / "velodyne_sync").is_dir()  # noqa: E731
     if train is None:
@@ -408,6 +427,7 @@ def load_alita(root, val: str = "val_5", name: str = "alita") -> ScanDataset:
     Runs: each TRAIN sub-folder, then DATABASE/<val>, then QUERY/<val>; each run in time order.
     """
     root = Path(root)
+    _refuse_unfinished(root, "ALITA")
     groups = []
     train_dir = root / "TRAIN"
     if train_dir.is_dir():
@@ -507,6 +527,7 @@ def load_wild_places(
     if version not in ("auto", "v2", "v3"):
         raise ValueError(f"load_wild_places: version must be 'auto', 'v2' or 'v3', got {version!r}")
     root = Path(root)
+    _refuse_unfinished(root, "Wild-Places")
     base, runs = _wild_places_runs(root, env, version)
     versions = {r[3] for r in runs}
     if len(versions) > 1:
@@ -591,6 +612,7 @@ def load_synthetic(root) -> ScanDataset:
     the MulRan, NCLT or ALITA layout are read by their own loader (``load_mulran(DIR)``, ...).
     """
     root = Path(root)
+    _refuse_unfinished(root, "synthetic")
     meta_file = root / "meta.json"
     if not meta_file.is_file():
         subs = sorted(p.name for p in root.iterdir() if (p / "meta.json").is_file()) if root.is_dir() else []

@@ -101,6 +101,17 @@ class PairLabels:
             raise ValueError(f"from_explicit: scan {j} is both a positive and a negative of anchor {i} ({both.size} such pairs)")
         return out
 
+    def fingerprint(self) -> str:
+        """sha256 of the labels (size, kind and both index sets): equal labels, equal fingerprints."""
+        import hashlib
+
+        h = hashlib.sha256(f"{self.num}|{self.explicit}|".encode())
+        for a in (self._pos_ptr, self._pos_idx, self._oth_ptr, self._oth_idx):
+            a = np.ascontiguousarray(a, np.int64)
+            h.update(f"{a.shape}|".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
     # -- per-anchor queries ---------------------------------------------------------------
     def positives(self, i: int) -> np.ndarray:
         """[k] int64 sorted positives of anchor ``i``."""

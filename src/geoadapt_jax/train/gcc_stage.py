@@ -23,7 +23,6 @@ a rerun resumes from the newest checkpoint.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 
@@ -32,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from geoadapt_jax import gcc, losses
+from geoadapt_jax import atomic, faults, gcc, losses
 from geoadapt_jax.train.checkpoint import CheckpointManager
 from geoadapt_jax.train.metrics import MetricsWriter
 from geoadapt_jax.train.config import DEFAULTS, preprocess_config_of, resolve, section
@@ -290,6 +289,7 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
                 state, loss = step_fn(state, put(train_prof[order[sl]]), put(y_train[order[sl]]), put(valid[sl]))
                 epoch_loss.append(float(loss))
             log.write(int(state.step), {"loss": float(np.mean(epoch_loss))}, stage="gcc", epoch=epoch)
+            faults.point("train-epoch:gcc")
             ckpt.save(epoch, state, extra={"epoch": epoch})
     ckpt.close()
     timings["train_s"] = time.perf_counter() - t2
@@ -306,8 +306,5 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
         "gcc_config": dataclasses.asdict(gcc_cfg),
         "timings_s": timings,
     }
-    tmp = os.path.join(workdir, "gcc_val.json.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(result, f, indent=2, default=float)
-    os.replace(tmp, os.path.join(workdir, "gcc_val.json"))
+    atomic.write_json(os.path.join(workdir, "gcc_val.json"), result, indent=2, default=float)
     return params

@@ -1,7 +1,9 @@
 """Run logging: `metrics.jsonl` (one JSON object a line) and a tqdm progress bar.
 
 Each record is written with a single `write` on a file opened in append mode and flushed, so a
-killed run leaves whole lines only (a reader skips at most a torn last line, see `read_metrics`).
+killed run leaves whole lines only (a reader skips at most a torn last line, see `read_metrics`);
+a writer opening a file that ends in a torn line ends that line first, so a resumed run's records
+stay readable.
 """
 
 from __future__ import annotations
@@ -33,7 +35,16 @@ class MetricsWriter:
     def __init__(self, path: str | os.PathLike):
         self.path = os.fspath(path)
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        torn = False
+        if os.path.isfile(self.path) and os.path.getsize(self.path):
+            with open(self.path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                torn = f.read(1) != b"\n"
         self._f = open(self.path, "a", encoding="utf-8")
+        if torn:
+            # A run killed mid-line left a torn record: end it, so the next record starts a line.
+            self._f.write("\n")
+            self._f.flush()
 
     def write(self, step: int, metrics: dict, **fields) -> None:
         """One line: {"step": step, "time": unix seconds, **fields, **metrics} (arrays to lists)."""

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from geoadapt_jax import losses
+from geoadapt_jax import atomic, faults, losses
 from geoadapt_jax.data.batching import Prefetcher
 from geoadapt_jax.models import LOCAL_DECODER, ModelConfig, PlaceRecognitionNet, init_model
 from geoadapt_jax.train import schedules
@@ -260,10 +260,7 @@ def validate(params, model_cfg, dataset, preprocess_cfg, radius: float = 3.0, ma
 
 
 def _write_json(path, obj):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2, default=float)
-    os.replace(tmp, path)
+    atomic.write_json(path, obj, indent=2, default=float)
 
 
 def run_epochs(*, name: str, workdir: str, state: TrainState, train_step, batcher, epochs: int,
@@ -300,6 +297,7 @@ def run_epochs(*, name: str, workdir: str, state: TrainState, train_step, batche
                         break
                     state, m = train_step(state, to_device(batch))
                     n += 1
+                    faults.point(f"train-step:{name}")
                     if n % log_every == 0 or n == steps_per_epoch:
                         m = jax.device_get(m)
                         rate = bar.update(float(m["loss"]), log_every if n % log_every == 0 else n % log_every)

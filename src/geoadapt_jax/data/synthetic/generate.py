@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
 import pathlib
 import shutil
 
@@ -22,6 +23,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from geoadapt_jax import atomic, faults
 from geoadapt_jax.data.synthetic import writers
 from geoadapt_jax.data.synthetic.layouts import (
     DATASET_SENSORS, LAYOUT_NAMES, WILD_PLACES_ENVS, WILD_PLACES_VERSIONS, make_layout,
@@ -30,6 +32,7 @@ from geoadapt_jax.data.synthetic.raycast import CastConfig, ScanCaster
 from geoadapt_jax.data.synthetic.sensors import SENSORS, Sensor, get_sensor
 from geoadapt_jax.data.synthetic.trajectory import held_out_regions, make_runs
 from geoadapt_jax.data.synthetic.worlds import DEFAULT_ROUTE_LENGTH, WORLDS, make_world
+from geoadapt_jax.locking import FolderLock
 
 log = logging.getLogger(__name__)
 
@@ -120,9 +123,40 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
               "runs": int(runs), "scans_per_run": int(scans_per_run), "seed": int(seed), "layout": layout,
               "config": dataclasses.asdict(config), "route_length": route_length, **extra}
     digest = params_hash(params)
+    if _complete(root, digest):
+        return root  # nothing to write: no lock needed (the dataset may lie on a read-only mount)
+    # One generator per dataset folder; another process asking for the same one waits for it. The
+    # lock file lies beside the folder, which holds nothing but the dataset.
+    with FolderLock(root, "dataset folder", lock_file=root.parent / f".{root.name}.lock").acquire(wait=True):
+        return _generate_locked(root, world=world, seed=seed, route_length=route_length, layout=layout, runs=runs,
+                                scans_per_run=scans_per_run, sensor=sensor, config=config, writer=writer,
+                                digest=digest, extra=extra, overwrite=overwrite, progress=progress)
+
+
+def _complete(root: pathlib.Path, digest: str) -> bool:
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("params_hash") == digest and meta.get("complete") is True
+
+
+def _temps_only(folder: pathlib.Path) -> bool:
+    """Whether a folder holds nothing but the temporaries of killed writers (or nothing)."""
+    return all(atomic.is_temp_name(p.name) for p in folder.iterdir())
+
+
+def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, runs, scans_per_run, sensor, config,
+                     writer, digest, extra, overwrite, progress) -> pathlib.Path:
     meta_path = root / "meta.json"
+    if root.is_dir():
+        for d in [root, *(q for q in root.rglob("*") if q.is_dir())]:
+            atomic.remove_stale_temps(d)  # half-written files of a killed generator
     if meta_path.exists():
-        old = json.loads(meta_path.read_text())
+        try:
+            old = json.loads(meta_path.read_text())
+        except ValueError:
+            old = {}  # written atomically, so only a damaged disk gets here: regenerate
         if old.get("params_hash") == digest and old.get("complete"):
             return root
         if old.get("params_hash") != digest:
@@ -131,7 +165,7 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
                     f"{root} holds a synthetic dataset made with other parameters (params_hash "
                     f"{old.get('params_hash')}, wanted {digest}); pass overwrite=True (--overwrite) to replace it")
             shutil.rmtree(root)
-    elif root.exists() and any(root.iterdir()):
+    elif root.exists() and not _temps_only(root):
         if not overwrite:
             raise FileExistsError(f"{root} exists, is not empty and has no meta.json; refusing to write into it")
         shutil.rmtree(root)
@@ -143,7 +177,7 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
             "params_hash": digest, "layout": layout, "generator_version": GENERATOR_VERSION, "complete": False}
     if extra:
         meta.update(extra, run_names=writer.run_names)
-    writers.atomic_write(meta_path, json.dumps(meta, indent=1).encode())
+    atomic.write_bytes(meta_path, json.dumps(meta, indent=1).encode())
     base_key = jax.random.key(seed)
     counts = []
     with tqdm(total=runs * scans_per_run, disable=not progress, desc=root.name, unit="scan") as bar:
@@ -159,13 +193,18 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
                 for i, scan in zip(todo, caster.cast_many((run.poses[i] for i in todo), keys)):
                     writer.write_scan(paths[i], scan)
                     bar.update(1)
+                    faults.point("generate:scan")
             writer.finish_run(r, run)
+            faults.point("generate:run")
             counts.extend(writer.count_points(p) for p in paths)
     writer.finish(meta["test_regions"])
     counts = np.asarray(counts)
+    # Scans are renamed into place without an fsync each; one sync makes them durable before
+    # meta.json says the dataset is complete.
+    os.sync()
     meta["complete"] = True
     meta["points_per_scan"] = {"mean": float(counts.mean()), "min": int(counts.min()), "max": int(counts.max())}
-    writers.atomic_write(meta_path, json.dumps(meta, indent=1).encode())
+    atomic.write_bytes(meta_path, json.dumps(meta, indent=1).encode())
     return root
 
 

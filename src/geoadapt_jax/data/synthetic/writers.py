@@ -2,18 +2,19 @@
 
 Every file is written atomically (a hidden temporary beside it, then a rename), so an
 interrupted generation never leaves a truncated file under a final name and can resume by
-skipping the files that exist. Readers live in `geoadapt_jax.io`; this module only writes.
+skipping the files that exist; the temporaries of a killed generator are removed when it resumes. Readers live in `geoadapt_jax.io`; this module only writes.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import os
 import pathlib
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from geoadapt_jax import atomic
 
 # Velodyne-to-cam0 extrinsic written to calib.txt: the usual axis swap (cam x = -velo y,
 # cam y = -velo z, cam z = velo x) and a small offset, so that readers must apply it.
@@ -28,13 +29,9 @@ _KITTI_P0 = [718.856, 0.0, 607.1928, 0.0, 0.0, 718.856, 185.2157, 0.0, 0.0, 0.0,
 
 
 def atomic_write(path: pathlib.Path, data: bytes) -> None:
-    """Writes `data` to `path` through a temporary file in the same directory and a rename."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    """Writes `data` to `path` through a temporary file in the same directory and a rename
+    (``geoadapt_jax.atomic``; without an fsync per file: the generator syncs once at the end)."""
+    atomic.write_bytes(path, data, durable=False)
 
 
 def write_bin(path: pathlib.Path, points: np.ndarray) -> None:
