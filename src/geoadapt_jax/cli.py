@@ -18,7 +18,9 @@ This module only parses arguments and prints; the work is done by the library.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import logging
 import os
 import sys
 
@@ -184,11 +186,12 @@ def cmd_embed(args) -> int:
     ds = _load_data(args, with_poses=False)
     emb = embed_clouds(b.params, b.model_cfg, ds, np.arange(len(ds)), b.preprocess_cfg, batch_size=args.batch_size,
                        with_local=False, keep_clouds=False, desc="embed")
+    from geoadapt_jax import atomic
+
     out = os.path.abspath(args.out)
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    tmp = out + ".tmp.npz"
-    np.savez(tmp, descriptors=emb["global"], timestamps=ds.timestamps, files=np.asarray([os.path.basename(p) for p in ds.paths]))
-    os.replace(tmp, out)
+    with atomic.open_for_write(out) as f:
+        np.savez(f, descriptors=emb["global"], timestamps=ds.timestamps,
+                 files=np.asarray([os.path.basename(p) for p in ds.paths]))
     _say(f"wrote {out}: descriptors [{emb['global'].shape[0]}, {emb['global'].shape[1]}] float32, timestamps, files "
          f"[protocol: preprocessing of the bundle, voxel {b.preprocess_cfg.voxel_size} m, {b.preprocess_cfg.num_points} points]")
     return 0
@@ -240,8 +243,7 @@ def adapt_config(bundle, args):
 
 
 def cmd_adapt(args) -> int:
-    from geoadapt_jax import pipeline, pseudo_labels
-    from geoadapt_jax.checkpoints import save_bundle
+    from geoadapt_jax import pipeline
     from geoadapt_jax.data import load_folder
 
     b = _bundle(args)
@@ -256,7 +258,16 @@ def cmd_adapt(args) -> int:
         return 2
     args.k = k
     config = adapt_config(b, args)
-    run = pipeline.Run(args.workdir)
+    # The workdir's lock is held from the first output to the bundle: a second `geoadapt adapt`
+    # (or an experiment) on it stops at once, naming this process.
+    with pipeline.Run(args.workdir) as run:
+        return _adapt_in(run, args, b, view, config, k)
+
+
+def _adapt_in(run, args, b, view, config, k) -> int:
+    from geoadapt_jax import pipeline, pseudo_labels
+    from geoadapt_jax.checkpoints import save_bundle
+
     labels = pipeline.pseudo_label_stage(config, run, b.params, b.model_cfg, b.gcc_params, b.gcc_cfg, view, b.preprocess_cfg)
     st = pseudo_labels.statistics(labels)
     _say(f"pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
@@ -367,17 +378,53 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input)."""
+    from geoadapt_jax import io
+    from geoadapt_jax.atomic import WriteError
     from geoadapt_jax.checkpoints import PreprocessingMismatchError
     from geoadapt_jax.data import DatasetNotFoundError
     from geoadapt_jax.io import DataFormatError
+    from geoadapt_jax.locking import FolderBusyError
 
     args = build_parser().parse_args(argv)
     try:
-        return int(args.fn(args) or 0)
-    except (PreprocessingMismatchError, DatasetNotFoundError, DataFormatError, FileNotFoundError) as exc:
+        with _warnings_to_stderr(args.command), io.count_nonfinite() as tally:
+            rc = int(args.fn(args) or 0)
+    except (PreprocessingMismatchError, DatasetNotFoundError, DataFormatError, FileNotFoundError, WriteError,
+            FolderBusyError) as exc:
         print(f"geoadapt {args.command}: {exc}", file=sys.stderr, flush=True)
         return 2
+    s = tally.summary()
+    if s["points"]:
+        print(f"geoadapt {args.command}: warning: dropped {s['points']} non-finite points (NaN or inf) in {s['files']} "
+              f"scan files, each named above; the rest of each scan was used", file=sys.stderr, flush=True)
+    return rc
 
+
+class _WarningFormatter(logging.Formatter):
+    def __init__(self, command: str):
+        super().__init__()
+        self.command = command
+
+    def format(self, record):
+        return f"geoadapt {self.command}: warning: {record.getMessage()}"
+
+
+@contextlib.contextmanager
+def _warnings_to_stderr(command: str):
+    """The library's warnings (a scan's dropped non-finite points, a damaged checkpoint step, a
+    lock taken over) as one line each on stderr while a command runs."""
+    logger = logging.getLogger("geoadapt_jax")
+    h = logging.StreamHandler(sys.stderr)
+    h.setLevel(logging.WARNING)
+    h.setFormatter(_WarningFormatter(command))
+    propagate = logger.propagate
+    logger.addHandler(h)
+    logger.propagate = False  # other libraries install handlers on the root logger: say it once
+    try:
+        yield
+    finally:
+        logger.removeHandler(h)
+        logger.propagate = propagate
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -4,7 +4,11 @@ Host-side numpy only: no JAX here. Scans come back as ``np.ndarray [n, 4] float3
 metres in the sensor frame, intensity) or ``[n, 3]`` where a format has no intensity; poses as
 ``T_world_sensor [S, 4, 4] float64`` with their timestamps. Every malformed input raises
 ``DataFormatError`` naming the file, what was expected and what was seen; nothing is silently
-guessed. Non-finite points are dropped (counted, with a logged warning) or raised on, by option.
+guessed: a reader either returns finite points (poses) or raises ``DataFormatError``, whatever
+the bytes of the file (``tests/test_io_fuzz.py`` holds them to it), and never allocates much more
+than the file's size, whatever its header claims. Non-finite points are dropped or raised on, by
+option; dropped points are counted per file (``count_nonfinite``) and each file with some is
+logged once as a warning.
 """
 
 from __future__ import annotations
@@ -22,8 +26,10 @@ from geoadapt_jax.ops.se3 import se3_from_quaternion, se3_from_rpy, se3_invert
 __all__ = [
     "DataFormatError",
     "MULRAN_T_BASE_LIDAR",
+    "NonfiniteTally",
     "NCLT_T_BODY_VELODYNE",
     "associate_nearest",
+    "count_nonfinite",
     "lzf_decompress",
     "nonfinite_dropped_count",
     "read_alita_pose",
@@ -60,10 +66,56 @@ class DataFormatError(ValueError):
 
 _nonfinite_lock = threading.Lock()
 _nonfinite_total = 0
+_nonfinite_warned: set[str] = set()
+_tallies: list["NonfiniteTally"] = []
+
+
+class NonfiniteTally:
+    """Non-finite points the scan readers dropped while it is started, per file, from any thread.
+
+    ``files``: {path: points dropped from that file} (a file read twice counts once).
+    Use as a context manager, or ``start()`` / ``stop()``.
+    """
+
+    def __init__(self):
+        self.files: dict[str, int] = {}
+
+    def start(self) -> "NonfiniteTally":
+        with _nonfinite_lock:
+            if self not in _tallies:
+                _tallies.append(self)
+        return self
+
+    def stop(self) -> None:
+        with _nonfinite_lock:
+            if self in _tallies:
+                _tallies.remove(self)
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def summary(self) -> dict:
+        """{"files": files with dropped points, "points": points dropped from them}."""
+        with _nonfinite_lock:
+            return {"files": len(self.files), "points": int(sum(self.files.values()))}
+
+    def largest(self, k: int = 3) -> list[tuple[str, int]]:
+        """The k files with the most dropped points, as (path, count)."""
+        with _nonfinite_lock:
+            return sorted(self.files.items(), key=lambda kv: (-kv[1], kv[0]))[:k]
+
+
+def count_nonfinite() -> NonfiniteTally:
+    """A tally of the non-finite points dropped from here on (``with io.count_nonfinite() as t:``)."""
+    return NonfiniteTally()
 
 
 def nonfinite_dropped_count(reset: bool = False) -> int:
-    """Total number of non-finite points dropped by the scan readers in this process so far."""
+    """Total number of non-finite points dropped by the scan readers in this process so far
+    (every read counts, also of a file read before)."""
     global _nonfinite_total
     with _nonfinite_lock:
         total = _nonfinite_total
@@ -89,13 +141,50 @@ def _finish_scan(points: np.ndarray, path: pathlib.Path, on_nonfinite: str) -> n
     if bad:
         if on_nonfinite == "raise":
             raise DataFormatError(f"{path}: expected finite points, found {bad} non-finite of {points.shape[0]}")
-        log.warning("%s: dropped %d non-finite points of %d", path, bad, points.shape[0])
+        key = str(path)
         with _nonfinite_lock:
             _nonfinite_total += bad
+            first = key not in _nonfinite_warned
+            _nonfinite_warned.add(key)
+            for t in _tallies:
+                t.files[key] = bad
+        if first:
+            log.warning("%s: dropped %d non-finite points of %d", path, bad, points.shape[0])
         points = points[finite]
     if points.shape[0] == 0:
         raise DataFormatError(f"{path}: expected at least one point, the scan is empty")
     return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def _text(path: pathlib.Path, what: str) -> str:
+    """A text file's content; DataFormatError naming the file when it is not text."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DataFormatError(f"{path}: expected a text file ({what}), saw non-text bytes at offset {e.start}") from None
+
+
+def _finite_poses(path: pathlib.Path, T: np.ndarray) -> np.ndarray:
+    """T [S, 4, 4] itself when every entry is finite (finite but huge inputs can overflow)."""
+    bad = np.flatnonzero(~np.isfinite(T.reshape(len(T), -1)).all(axis=1))
+    if bad.size:
+        raise DataFormatError(f"{path}: pose {int(bad[0]) + 1} (and {bad.size - 1} more) is not finite once "
+                              f"composed (values too large?)")
+    return T
+
+
+def _finite_rows(path: pathlib.Path, rows: np.ndarray, what: str) -> None:
+    bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+    if bad.size:
+        raise DataFormatError(f"{path}: expected finite numbers ({what}), {bad.size} rows have NaN or inf "
+                              f"(first: data row {int(bad[0]) + 1})")
+
+
+def _f32(values: np.ndarray) -> np.ndarray:
+    """float32 copy; values beyond float32's range become inf (then dropped as non-finite points)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.asarray(values).astype(np.float32)
 
 
 def _check_count(path: pathlib.Path, n: int, expected_count: int | None, what: str) -> None:
@@ -103,21 +192,27 @@ def _check_count(path: pathlib.Path, n: int, expected_count: int | None, what: s
         raise DataFormatError(f"{path}: expected {expected_count} {what}, found {n}")
 
 
-def _numeric_rows(path: pathlib.Path, ncols: int, what: str, *, skip_header: bool = False) -> np.ndarray:
-    """Rows of a comma- or whitespace-separated numeric text file as [S, ncols] float64."""
+def _numeric_rows(path: pathlib.Path, ncols: int, what: str, *, skip_header: bool = False,
+                  finite: bool = True) -> np.ndarray:
+    """Rows of a comma- or whitespace-separated numeric text file as [S, ncols] float64.
+
+    finite: NaN / inf values are an error (naming the line); False keeps them for the caller.
+    """
     rows = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or (skip_header and lineno == 1):
-                continue
-            parts = [s for s in re.split(r"[,\s]+", line) if s]
-            if len(parts) != ncols:
-                raise DataFormatError(f"{path}:{lineno}: expected {ncols} numbers per line ({what}), saw {len(parts)}")
-            try:
-                rows.append([float(s) for s in parts])
-            except ValueError as e:
-                raise DataFormatError(f"{path}:{lineno}: expected numbers ({what}), saw {line[:80]!r}") from e
+    for lineno, line in enumerate(_text(path, what).splitlines(), 1):
+        line = line.strip()
+        if not line or (skip_header and lineno == 1):
+            continue
+        parts = [s for s in re.split(r"[,\s]+", line) if s]
+        if len(parts) != ncols:
+            raise DataFormatError(f"{path}:{lineno}: expected {ncols} numbers per line ({what}), saw {len(parts)}")
+        try:
+            vals = [float(s) for s in parts]
+        except ValueError as e:
+            raise DataFormatError(f"{path}:{lineno}: expected numbers ({what}), saw {line[:80]!r}") from e
+        if finite and not all(np.isfinite(vals)):
+            raise DataFormatError(f"{path}:{lineno}: expected finite numbers ({what}), saw {line[:80]!r}")
+        rows.append(vals)
     if not rows:
         raise DataFormatError(f"{path}: expected at least one line of {what}, the file is empty")
     return np.asarray(rows, np.float64)
@@ -224,6 +319,8 @@ def lzf_decompress(data: bytes, expected_size: int) -> bytes:
     return bytes(out)
 
 
+LZF_MAX_RATIO = 88  # the most bytes one LZF input byte can decode to (a 3-byte reference of 264)
+
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
               ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}  # fmt: skip
 
@@ -276,14 +373,23 @@ def read_pcd(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
             n = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
     except (KeyError, ValueError, IndexError) as e:
         raise DataFormatError(f"{p}: bad PCD header values (SIZE {sizes}, TYPE {types}, COUNT {counts}): {e}") from e
+    if n < 0 or any(c < 1 for c in counts_i):
+        raise DataFormatError(f"{p}: expected a point count >= 0 and field COUNTs >= 1, saw {n} points, COUNT {counts}")
     missing = [f for f in "xyz" if f not in fields]
     if missing:
         raise DataFormatError(f"{p}: expected PCD fields x, y, z, saw {fields}")
     want = ["x", "y", "z"] + (["intensity"] if "intensity" in fields else [])
     # Unique names so repeated padding fields ("_") still form a valid structured dtype.
     names = [f"{f}__{i}" for i, f in enumerate(fields)]
-    col = {f: names[i] for i, f in enumerate(fields) if f in want}
-    rec = np.dtype([(nm, dt, (c,)) if c > 1 else (nm, dt) for nm, dt, c in zip(names, dtypes, counts_i)])
+    col = {f: names[fields.index(f)] for f in want}  # the first field of each name
+    # A record larger than the whole file cannot describe it (and would not fit a dtype).
+    point_bytes = sum(dt.itemsize * c for dt, c in zip(dtypes, counts_i))
+    if point_bytes > max(len(buf), 1) * 8:
+        raise DataFormatError(f"{p}: PCD header describes {point_bytes}-byte points, the whole file has {len(buf)} bytes")
+    try:
+        rec = np.dtype([(nm, dt, (c,)) if c > 1 else (nm, dt) for nm, dt, c in zip(names, dtypes, counts_i)])
+    except ValueError as e:
+        raise DataFormatError(f"{p}: PCD fields {fields} with COUNT {counts} do not form a point record: {e}") from e
     mode = header["DATA"][0].lower() if header["DATA"] else ""
     body = buf[offset:]
     if mode == "ascii":
@@ -301,7 +407,8 @@ def read_pcd(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
         if len(body) < n * rec.itemsize:
             raise DataFormatError(f"{p}: expected {n * rec.itemsize} bytes of binary PCD data, saw {len(body)}")
         arr = np.frombuffer(body, dtype=rec, count=n)
-        out = np.stack([arr[col[f]] for f in want], axis=1)
+        # A field with COUNT > 1 contributes its first element.
+        out = np.stack([arr[col[f]] if arr[col[f]].ndim == 1 else arr[col[f]][:, 0] for f in want], axis=1)
     elif mode == "binary_compressed":
         if len(body) < 8:
             raise DataFormatError(f"{p}: binary_compressed PCD lacks its 8-byte size header")
@@ -310,6 +417,10 @@ def read_pcd(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
             raise DataFormatError(f"{p}: expected {csize} bytes of compressed PCD data, saw {len(body) - 8}")
         if usize != n * rec.itemsize:
             raise DataFormatError(f"{p}: uncompressed size {usize} != {n} points x {rec.itemsize} bytes")
+        if usize > LZF_MAX_RATIO * csize:
+            # LZF expands 3 bytes into at most 264: the header lies (checked before allocating).
+            raise DataFormatError(f"{p}: uncompressed size {usize} cannot come from {csize} bytes of LZF data "
+                                  f"(at most {LZF_MAX_RATIO}x)")
         try:
             raw = lzf_decompress(body[8 : 8 + csize], usize)
         except DataFormatError as e:
@@ -323,7 +434,7 @@ def read_pcd(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
         out = np.stack([cols[col[f]] for f in want], axis=1)
     else:
         raise DataFormatError(f"{p}: expected DATA ascii, binary or binary_compressed, saw {header['DATA']}")
-    return _finish_scan(out.astype(np.float32), p, on_nonfinite)
+    return _finish_scan(_f32(out), p, on_nonfinite)
 
 
 def write_pcd(path: PathLike, points: np.ndarray, binary: bool = True) -> None:
@@ -367,34 +478,46 @@ def read_ply(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
     if not buf.startswith(b"ply"):
         raise DataFormatError(f"{p}: expected a PLY file starting with 'ply', saw {buf[:8]!r}")
     end = buf.find(b"end_header")
-    if end < 0:
+    newline = buf.find(b"\n", end) if end >= 0 else -1
+    if end < 0 or newline < 0:
         raise DataFormatError(f"{p}: PLY header has no end_header line")
     lines = buf[:end].decode("ascii", "replace").splitlines()
-    body = buf[buf.index(b"\n", end) + 1 :]
+    body = buf[newline + 1 :]
     fmt, n, props, element = None, None, [], None
-    for line in lines[1:]:
+    for lineno, line in enumerate(lines[1:], 2):
         parts = line.split()
-        if not parts:
+        if not parts or parts[0] in ("comment", "obj_info"):
             continue
         if parts[0] == "format":
-            fmt = parts[1]
+            fmt = parts[1] if len(parts) > 1 else ""
         elif parts[0] == "element":
             if element == "vertex":
                 break  # later elements follow the vertex block; not needed
-            element = parts[1]
+            element = parts[1] if len(parts) > 1 else ""
             if element != "vertex":
                 raise DataFormatError(f"{p}: expected the vertex element first, saw element {element!r}")
-            n = int(parts[2])
+            try:
+                n = int(parts[2])
+            except (IndexError, ValueError):
+                n = -1
+            if n < 0:
+                raise DataFormatError(f"{p}:{lineno}: expected 'element vertex COUNT' with COUNT >= 0, saw {line[:80]!r}")
         elif parts[0] == "property" and element == "vertex":
-            if parts[1] == "list" or parts[1] not in _PLY_TYPES:
-                raise DataFormatError(f"{p}: unsupported vertex property {' '.join(parts[1:])!r}")
+            if len(parts) != 3 or parts[1] not in _PLY_TYPES:
+                raise DataFormatError(f"{p}: unsupported vertex property {' '.join(parts[1:])[:80]!r} (expected a "
+                                      f"scalar type of {sorted(_PLY_TYPES)} and a name)")
+            if parts[2] in [nm for nm, _ in props]:
+                raise DataFormatError(f"{p}: vertex property {parts[2]!r} is declared twice")
             props.append((parts[2], _PLY_TYPES[parts[1]]))
     names = [nm for nm, _ in props]
     if n is None or not {"x", "y", "z"} <= set(names):
         raise DataFormatError(f"{p}: expected a vertex element with x, y, z, saw properties {names}")
     want = ["x", "y", "z"] + (["intensity"] if "intensity" in names else [])
     if fmt == "ascii":
-        vals = np.array(body.decode("ascii").split()[: n * len(props)], dtype=np.float64)
+        try:
+            vals = np.array(body.decode("ascii").split()[: n * len(props)], dtype=np.float64)
+        except ValueError as e:  # non-ASCII bytes or a token that is not a number
+            raise DataFormatError(f"{p}: expected ascii numbers in the vertex data: {str(e)[:120]}") from None
         if vals.size != n * len(props):
             raise DataFormatError(f"{p}: expected {n} vertices x {len(props)} values, saw {vals.size} values")
         vals = vals.reshape(n, len(props))
@@ -408,19 +531,41 @@ def read_ply(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
         out = np.stack([arr[f] for f in want], axis=1)
     else:
         raise DataFormatError(f"{p}: expected PLY format ascii or binary_*_endian, saw {fmt!r}")
-    return _finish_scan(out.astype(np.float32), p, on_nonfinite)
+    return _finish_scan(_f32(out), p, on_nonfinite)
+
+
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _load_npy(p: pathlib.Path, what: str) -> np.ndarray:
+    """A plain numeric .npy array, read only after its header was checked against the file's size
+    (a header claiming more data than the file holds, or objects, is a DataFormatError)."""
+    with open(p, "rb") as f:
+        head = f.read(len(_NPY_MAGIC))
+    if head != _NPY_MAGIC:
+        raise DataFormatError(f"{p}: expected a .npy file ({what}), it does not start with the .npy magic bytes")
+    try:
+        # Memory-mapping reads the header and checks that the data it describes is in the file.
+        mm = np.load(p, mmap_mode="r", allow_pickle=False)
+        if not isinstance(mm, np.ndarray):
+            raise ValueError(f"loaded a {type(mm).__name__}")
+        if mm.dtype.kind not in "biuf" or mm.dtype.fields is not None:
+            raise ValueError(f"dtype {mm.dtype} is not a plain number type")
+        arr = np.array(mm)
+        del mm
+    except Exception as e:  # numpy's header parser raises ValueError, SyntaxError, tokenize errors, ...
+        raise DataFormatError(f"{p}: expected a plain numeric .npy array ({what}), could not read it "
+                              f"({type(e).__name__}: {str(e)[:200]})") from None
+    return arr
 
 
 def read_npy_scan(path: PathLike, *, on_nonfinite: str = "drop") -> np.ndarray:
     """``.npy`` array [n, >= 3] -> [n, 3] or [n, 4] float32 (x, y, z, and column 3 if present)."""
     p = _existing(path, "NPY point cloud")
-    try:
-        arr = np.load(p, allow_pickle=False)
-    except ValueError as e:
-        raise DataFormatError(f"{p}: not a plain .npy array: {e}") from e
+    arr = _load_npy(p, "[n, 3+] points")
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise DataFormatError(f"{p}: expected an [n, 3+] point array, saw shape {arr.shape}")
-    return _finish_scan(arr[:, :4].astype(np.float32), p, on_nonfinite)
+    return _finish_scan(_f32(arr[:, :4]), p, on_nonfinite)
 
 
 def read_scan(path: PathLike, *, bin_format: str = "kitti", on_nonfinite: str = "drop") -> np.ndarray:
@@ -456,7 +601,7 @@ def _rows_to_T(rows12: np.ndarray) -> np.ndarray:
 
 def _read_kitti_tr(calib_path: PathLike) -> np.ndarray:
     p = _existing(calib_path, "KITTI calib.txt")
-    for line in p.read_text().splitlines():
+    for line in _text(p, "KITTI calibration").splitlines():
         if line.startswith("Tr:"):
             try:
                 vals = np.array([float(v) for v in line[3:].split()], np.float64)
@@ -481,7 +626,7 @@ def read_kitti_poses(poses_path: PathLike, calib_path: PathLike, *, expected_cou
     tr = _read_kitti_tr(calib_path)
     rows = _numeric_rows(p, 12, "row-major 3x4 cam0 pose")
     _check_count(p, rows.shape[0], expected_count, "poses (one per scan)")
-    return _rows_to_T(rows) @ tr
+    return _finite_poses(p, _rows_to_T(rows) @ tr)
 
 
 def read_kitti_times(path: PathLike, *, expected_count: int | None = None) -> np.ndarray:
@@ -528,25 +673,28 @@ def read_mulran_poses(
     """
     p = _existing(csv_path, "MulRan global_pose.csv")
     ts, rows = [], []
-    with open(p) as f:
-        for lineno, line in enumerate(f, 1):
-            parts = [s for s in re.split(r"[,\s]+", line.strip()) if s]
-            if not parts:
-                continue
-            if len(parts) != 13:
-                raise DataFormatError(f"{p}:{lineno}: expected 13 columns (ts_ns + 3x4 pose), saw {len(parts)}")
-            try:
-                ts.append(int(parts[0]))
-                rows.append([float(v) for v in parts[1:]])
-            except ValueError as e:
-                raise DataFormatError(f"{p}:{lineno}: expected an integer ts_ns and 12 numbers, saw {line[:80]!r}") from e
+    for lineno, line in enumerate(_text(p, "MulRan poses").splitlines(), 1):
+        parts = [s for s in re.split(r"[,\s]+", line.strip()) if s]
+        if not parts:
+            continue
+        if len(parts) != 13:
+            raise DataFormatError(f"{p}:{lineno}: expected 13 columns (ts_ns + 3x4 pose), saw {len(parts)}")
+        try:
+            t = int(parts[0])
+            vals = [float(v) for v in parts[1:]]
+        except ValueError as e:
+            raise DataFormatError(f"{p}:{lineno}: expected an integer ts_ns and 12 numbers, saw {line[:80]!r}") from e
+        if not -(2**63) <= t < 2**63 or not all(np.isfinite(vals)):
+            raise DataFormatError(f"{p}:{lineno}: expected an int64 ts_ns and 12 finite numbers, saw {line[:80]!r}")
+        ts.append(t)
+        rows.append(vals)
     if not ts:
         raise DataFormatError(f"{p}: expected at least one pose line, the file is empty")
     _check_count(p, len(ts), expected_count, "poses")
     T = _rows_to_T(np.asarray(rows, np.float64))
     if to_lidar:
         T = T @ MULRAN_T_BASE_LIDAR
-    return np.asarray(ts, np.int64), T
+    return np.asarray(ts, np.int64), _finite_poses(p, T)
 
 
 def associate_nearest(scan_ts: np.ndarray, pose_ts: np.ndarray, max_dt) -> tuple[np.ndarray, np.ndarray]:
@@ -587,8 +735,8 @@ def read_wild_places_poses(csv_path: PathLike, *, expected_count: int | None = N
     columns; without a header the column order above is assumed. Quaternions are scalar-last.
     """
     p = _existing(csv_path, "Wild-Places pose CSV")
-    with open(p) as f:
-        first = f.readline().strip()
+    lines = _text(p, "Wild-Places poses").splitlines()
+    first = lines[0].strip() if lines else ""
     cols = [c.strip().lower() for c in first.split(",")]
     has_header = bool(cols) and not re.match(r"^[-+0-9.eE]+$", cols[0] or "x")
     names = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -604,7 +752,13 @@ def read_wild_places_poses(csv_path: PathLike, *, expected_count: int | None = N
     _check_count(p, rows.shape[0], expected_count, "poses")
     if not np.isfinite(rows).all():
         raise DataFormatError(f"{p}: expected finite pose values, found non-finite rows")
-    return rows[:, 0].copy(), se3_from_quaternion(rows[:, 4:8], rows[:, 1:4])
+    with np.errstate(over="ignore"):
+        qn = np.linalg.norm(rows[:, 4:8], axis=1)
+    bad = np.flatnonzero(~np.isfinite(qn) | (qn < 1e-9))
+    if bad.size:
+        raise DataFormatError(f"{p}: expected unit quaternions (qx, qy, qz, qw), data row {int(bad[0]) + 1} has one of "
+                              f"length {qn[bad[0]]:.3g}")
+    return rows[:, 0].copy(), _finite_poses(p, se3_from_quaternion(rows[:, 4:8] / qn[:, None], rows[:, 1:4]))
 
 
 def write_wild_places_poses(csv_path: PathLike, timestamps: np.ndarray, poses: np.ndarray) -> None:
@@ -641,7 +795,7 @@ def read_nclt_poses(csv_path: PathLike, *, expected_count: int | None = None) ->
     The Velodyne's pose is ``T_world_body @ NCLT_T_BODY_VELODYNE`` (what ``load_nclt`` returns).
     """
     p = _existing(csv_path, "NCLT ground-truth CSV")
-    rows = _numeric_rows(p, 7, "utime,x,y,z,roll,pitch,heading")
+    rows = _numeric_rows(p, 7, "utime,x,y,z,roll,pitch,heading", finite=False)
     finite = np.isfinite(rows).all(axis=1)
     if not finite.all():
         log.warning("%s: dropped %d ground-truth rows with non-finite values", p, int((~finite).sum()))
@@ -650,17 +804,19 @@ def read_nclt_poses(csv_path: PathLike, *, expected_count: int | None = None) ->
         raise DataFormatError(f"{p}: expected finite ground-truth rows, every row has non-finite values")
     _check_count(p, rows.shape[0], expected_count, "poses")
     # utime (~1.3e15 us) is exactly representable in float64 (< 2**53).
-    return rows[:, 0].astype(np.int64), se3_from_rpy(rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 1:4])
+    u = rows[:, 0]
+    bad = np.flatnonzero((np.abs(u) >= 2.0**53) | (u != np.round(u)))
+    if bad.size:
+        raise DataFormatError(f"{p}: expected integer utime microseconds below 2^53, kept row {int(bad[0]) + 1} has "
+                              f"{u[bad[0]]!r}")
+    return u.astype(np.int64), _finite_poses(p, se3_from_rpy(rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 1:4]))
 
 
 def read_alita_pose(npy_path: PathLike) -> tuple[np.ndarray, float]:
     """ALITA per-scan pose ``.npy`` (x, y, z, roll, pitch, yaw [scipy 'xyz', radians], timestamp)
     -> (T_world_sensor [4, 4] float64, timestamp)."""
     p = _existing(npy_path, "ALITA pose .npy")
-    try:
-        v = np.asarray(np.load(p, allow_pickle=False), np.float64).reshape(-1)
-    except ValueError as e:
-        raise DataFormatError(f"{p}: expected a numeric .npy of 7 values, could not read it: {e}") from e
+    v = _load_npy(p, "7 pose values").astype(np.float64).reshape(-1)
     if v.size != 7 or not np.isfinite(v).all():
         raise DataFormatError(f"{p}: expected 7 finite values (x, y, z, roll, pitch, yaw, timestamp), saw {v.size}: {v[:8]}")
     return se3_from_rpy(v[3], v[4], v[5], v[:3]), float(v[6])

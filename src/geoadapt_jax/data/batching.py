@@ -25,6 +25,7 @@ size batches of a split with a ``valid`` row mask for the last, partial batch.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 from typing import Any, Callable, Iterable, Iterator
@@ -35,6 +36,8 @@ import numpy as np
 from geoadapt_jax.data.augment import AugmentConfig, augment_batch
 from geoadapt_jax.data.mining import PairLabels
 from geoadapt_jax.data.preprocess import PreprocessConfig, preprocess_batch
+
+log = logging.getLogger(__name__)
 
 __all__ = ["EvalLoader", "Prefetcher", "TupleBatcher", "iterate_clouds"]
 
@@ -222,6 +225,25 @@ class Prefetcher:
         self.close()
 
 
+_empty_warned: set[str] = set()
+
+
+def _warn_empty(dataset, rows, mask, cfg: PreprocessConfig) -> None:
+    """Says (once per scan) when a scan has no point left after preprocessing: every point lay
+    outside min_range..max_range of the sensor (a scan in world coordinates, far from its sensor
+    origin, looks like this). It is embedded as an empty cloud, which matches nothing."""
+    paths = getattr(dataset, "paths", None)
+    for i, m in zip(rows, mask):
+        if m.any():
+            continue
+        where = str(paths[int(i)]) if paths is not None else f"{getattr(dataset, 'name', 'dataset')}[{int(i)}]"
+        if where in _empty_warned:
+            continue
+        _empty_warned.add(where)
+        log.warning("%s: no point lies within %g-%g m of the sensor origin after preprocessing (is the scan in the "
+                    "sensor frame?); it is embedded as an empty cloud", where, cfg.min_range, cfg.max_range)
+
+
 def iterate_clouds(dataset, indices, cfg: PreprocessConfig, batch_size: int, seed: int = 0) -> Iterator[dict]:
     """Fixed-size batches of preprocessed clouds, for embedding a split.
 
@@ -247,6 +269,7 @@ def iterate_clouds(dataset, indices, cfg: PreprocessConfig, batch_size: int, see
         ids = np.concatenate([rows, np.zeros(batch_size - n, np.int64)])
         xyz, mask = preprocess_batch(scans, cfg, key, ids=ids)
         valid = np.arange(batch_size) < n
+        _warn_empty(dataset, rows, np.asarray(mask)[:n], cfg)
         yield {
             "xyz": xyz,
             "mask": mask,
