@@ -50,12 +50,12 @@ def tiny_bundle(tmp_path_factory):
 def test_cli_names_each_file_with_dropped_points_and_the_total(nan_folder, tiny_bundle, tmp_path, capsys):
     out = tmp_path / "desc.npz"
     assert cli.main(["embed", "--checkpoint", str(tiny_bundle), "--data", str(nan_folder), "--out", str(out)]) == 0
-    err = capsys.readouterr().err.splitlines()
-    assert f"geoadapt embed: warning: {nan_folder / '000001.bin'}: dropped 3 non-finite points of 600" in err
-    assert f"geoadapt embed: warning: {nan_folder / '000002.bin'}: dropped 2 non-finite points of 600" in err
-    assert not any("000000.bin" in line or "000003.bin" in line for line in err)
-    assert err[-1] == ("geoadapt embed: warning: dropped 5 non-finite points (NaN or inf) in 2 scan files, each named "
-                       "above; the rest of each scan was used")
+    err = capsys.readouterr().err  # the progress bar shares stderr (carriage returns)
+    assert f"geoadapt embed: warning: {nan_folder / '000001.bin'}: dropped 3 non-finite points of 600\n" in err
+    assert f"geoadapt embed: warning: {nan_folder / '000002.bin'}: dropped 2 non-finite points of 600\n" in err
+    assert "000000.bin" not in err and "000003.bin" not in err
+    assert err.endswith("geoadapt embed: warning: dropped 5 non-finite points (NaN or inf) in 2 scan files, each named "
+                        "above; the rest of each scan was used\n")
     with np.load(out) as z:
         assert np.isfinite(z["descriptors"]).all() and z["descriptors"].shape[0] == 4
 
@@ -122,8 +122,9 @@ def test_degenerate_clouds_give_finite_descriptors_and_verifications(tiny_bundle
 
 
 @pytest.mark.allow_nonfinite
-def test_control_a_nan_point_reaching_the_model_poisons_the_descriptor(tiny_bundle):
-    """Why dropping matters: the same cloud with one NaN row unmasked gives a NaN descriptor."""
+def test_control_a_nan_point_reaching_the_model_ruins_the_descriptor(tiny_bundle):
+    """Why dropping matters: the same cloud with one NaN coordinate left in collapses to a
+    constant descriptor (finite, so nothing downstream would notice)."""
     b = load_bundle(tiny_bundle)
     pc = PreprocessConfig.for_dataset("synthetic", num_points=b.model_cfg.num_points)
     xyz, mask = preprocess_batch([_scan(1)], pc, key=0)
@@ -131,4 +132,6 @@ def test_control_a_nan_point_reaching_the_model_poisons_the_descriptor(tiny_bund
     clean = models.embed(b.params, b.model_cfg, jnp.asarray(xyz), jnp.asarray(mask))["global"]
     xyz[0, 0, 0] = np.nan
     dirty = models.embed(b.params, b.model_cfg, jnp.asarray(xyz), jnp.asarray(mask))["global"]
-    assert np.isfinite(np.asarray(clean)).all() and not np.isfinite(np.asarray(dirty)).all()
+    clean, dirty = np.asarray(clean), np.asarray(dirty)
+    assert np.isfinite(clean).all() and np.ptp(clean) > 0.1
+    assert not np.isfinite(dirty).all() or np.ptp(dirty) < 1e-3  # NaN, or collapsed to a constant
