@@ -186,3 +186,24 @@ def test_stage_marker_of_other_inputs_is_not_trusted(tmp_path, capsys):
     assert "computed from another params" in capsys.readouterr().out
     assert not (tmp_path / "w" / "checkpoints" / "thing").exists()  # its checkpoints were of the old inputs
     run.close()
+
+
+def test_resuming_stage_with_a_damaged_checkpoint_says_so_and_ends_identically(smoke_run, tmp_path, caplog):
+    """The pretrain stage is to be resumed (its params and marker gone) from a checkpoint whose
+    only step has a flipped bit: it says so, moves the step aside, trains again from the start and
+    writes the same parameters."""
+    c, ref, _ = smoke_run
+    work = tmp_path / "work"
+    shutil.copytree(ref, work, ignore=shutil.ignore_patterns(".lock"))
+    (work / "stages" / "pretrain.json").unlink()
+    (work / "params" / "pretrain.msgpack").unlink()
+    ckdir = work / "checkpoints" / "pretrain"
+    (step,) = [p for p in ckdir.iterdir() if p.name.isdigit()]
+    victim = _largest_file(step / "state")
+    _flip(victim)
+    with caplog.at_level("WARNING", logger="geoadapt_jax.train.checkpoint"):
+        pipeline.run_experiment(smoke_config(c.source.root), work, stages=["pretrain"])
+    assert f"checkpoint step {step.name} is damaged ({victim}" in caplog.text
+    assert "no earlier step to fall back to" in caplog.text
+    assert (work / "params" / "pretrain.msgpack").read_bytes() == (ref / "params" / "pretrain.msgpack").read_bytes()
+    assert any((work / "checkpoints" / "pretrain.damaged").iterdir())
