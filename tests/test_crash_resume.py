@@ -4,7 +4,7 @@ The kills are SIGKILLs at exact, repeatable moments: ``GEOADAPT_KILL_AT=NAME@N``
 kill itself at the N-th time it reaches the named point (``geoadapt_jax.faults``): a temporary
 file half written or complete but not renamed, a scan of the simulated dataset written, a train
 step, a checkpoint saved, a stage marker written, a plot drawn, ... A few slow cases kill from
-outside at seeded random times instead.
+outside instead, at seeded random moments between those points.
 
 What "the same results" means: results.json equal in every entry but ``timings_s`` (wall-clock
 seconds, which a resumed run measures differently); the plots byte-identical; report.md equal
@@ -175,6 +175,35 @@ def test_killed_stage_resumes_to_identical_results(smoke_run, tmp_path, stage, p
     assert_same_outputs(work, ref)
 
 
+def test_adapt_killed_while_saving_its_bundle_leaves_no_loadable_half_and_resumes(tmp_path):
+    import jax
+    import numpy as np
+
+    from _own_data_scenes import make_bundle
+    from geoadapt_jax import cli, io
+    from geoadapt_jax.checkpoints import load_bundle
+
+    scans = tmp_path / "scans"
+    for i in range(4):
+        io.write_kitti_bin(scans / f"{i:06d}.bin", np.random.default_rng(i).normal(0, 10, (800, 4)).astype(np.float32))
+    source = make_bundle(tmp_path / "source", num_corr=64, num_points=256)
+
+    def argv(work):
+        return ["adapt", "--checkpoint", str(source), "--data", str(scans), "--workdir", str(work), "--k", "2",
+                "--epochs", "1", "--steps-per-epoch", "1", "--tuples-per-batch", "1"]
+
+    assert cli.main(argv(tmp_path / "uninterrupted")) == 0
+    work = tmp_path / "work"
+    run_killed_at([sys.executable, "-m", "geoadapt_jax.cli", *argv(work)], "checkpoint-save:bundle")
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint step"):
+        load_bundle(work / "bundle")  # its config.json is there, its weights are not: never loaded
+    assert cli.main(argv(work)) == 0  # the plain re-run
+    got, want = load_bundle(work / "bundle"), load_bundle(tmp_path / "uninterrupted" / "bundle")
+    assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), got.params, want.params))
+    assert (work / "pseudo_labels.npz").read_bytes() == (tmp_path / "uninterrupted" / "pseudo_labels.npz").read_bytes()
+    assert not temp_files(work)
+
+
 # ------------------------------------------------------------------ slow: every stage, from scratch
 # Moments of a whole smoke run (names of geoadapt_jax.faults points, @N: the N-th time a point is
 # reached). Those before "config" kill during data generation and start without data.
@@ -246,17 +275,31 @@ def test_killed_anywhere_resumes_to_identical_results(reference_run, tmp_path, p
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
-def test_killed_at_a_random_time_resumes_to_identical_results(reference_run, tmp_path, seed):
-    """Kills from outside at seeded random times of a run from scratch (data generation included)."""
-    data0, ref, cache, seconds = reference_run
-    data, work = tmp_path / "data", tmp_path / "work"
-    delay = random.Random(seed).uniform(3.0, seconds + 15.0)  # generation adds ~15 s to the reference's time
-    proc = subprocess.Popen(experiment_cmd(data, work), cwd=REPO_ROOT, env=subprocess_env(cache),
+def test_killed_from_outside_at_a_random_moment_resumes_to_identical_results(reference_run, tmp_path, seed):
+    """SIGKILL from outside, at a seeded random moment of a run from scratch (data generation
+    included): after the run has passed a random number of its named points, plus a random
+    fraction of a second, so the kill lands between them."""
+    _, ref, cache, _ = reference_run
+    data, work, trace = tmp_path / "data", tmp_path / "work", tmp_path / "trace.txt"
+    rng = random.Random(seed)
+    # A run from scratch passes ~680 points generating its data, then ~200 in its stages: even
+    # seeds kill during generation, odd ones during the stages.
+    after_points = rng.randint(1, 600) if seed % 2 == 0 else rng.randint(690, 850)
+    extra_s = rng.uniform(0.0, 1.0)
+    proc = subprocess.Popen(experiment_cmd(data, work), cwd=REPO_ROOT, env=subprocess_env(cache, **{faults.TRACE_ENV: trace}),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        proc.wait(timeout=delay)
-    except subprocess.TimeoutExpired:
+        deadline = time.monotonic() + 900
+        while proc.poll() is None and time.monotonic() < deadline:
+            if trace.is_file() and len(trace.read_text().splitlines()) >= after_points:
+                break
+            time.sleep(0.02)
+        time.sleep(extra_s)
+        assert proc.poll() is None, f"the run ended before point {after_points}"
         proc.send_signal(signal.SIGKILL)
+    finally:
         proc.wait()
+    passed = trace.read_text().splitlines()
+    print(f"random kill {seed}: after {len(passed)} points (last {passed[-1]!r}) + {extra_s:.2f} s")
     run_plain(experiment_cmd(data, work), cache=cache)
     assert_same_outputs(work, ref)

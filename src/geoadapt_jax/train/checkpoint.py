@@ -104,6 +104,7 @@ class CheckpointManager:
         the write (earlier steps are untouched).
         """
         step = int(step)
+        faults.point(f"checkpoint-save:{os.path.basename(self.directory)}")
         try:
             saved = self._mgr.save(
                 step,
