@@ -25,8 +25,7 @@ if "xla_force_host_platform_device_count" not in _flags:
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-REAL_DATA = pathlib.Path(os.environ.get("GEOADAPT_REAL_DATA", REPO_ROOT.parent / "shared" / "data" / "real"))
+from _paths import REAL_DATA, REPO_ROOT  # noqa: E402,F401
 
 
 def pytest_configure(config):

@@ -30,7 +30,7 @@ import time
 
 import pytest
 
-from conftest import REPO_ROOT
+from _paths import REPO_ROOT
 from experiments import synthetic_urban_to_forest
 from geoadapt_jax import atomic, faults, pipeline
 from geoadapt_jax.data import DatasetNotFoundError, load_synthetic

@@ -14,7 +14,7 @@ import re
 
 import pytest
 
-from conftest import REAL_DATA, REPO_ROOT
+from _paths import REAL_DATA, REPO_ROOT
 
 DOC_FILES = [REPO_ROOT / "README.md"] + sorted((REPO_ROOT / "docs").glob("*.md"))
 KINDS = ("shell", "pseudo", "text")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from _own_data_scenes import make_bundle
-from conftest import REPO_ROOT
+from _paths import REPO_ROOT
 from geoadapt_jax import io, locking
 from test_crash_resume import experiment_cmd, subprocess_env
 
