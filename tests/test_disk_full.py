@@ -151,12 +151,17 @@ def _umask() -> int:
 
 
 # ------------------------------------------------------------------ a real small file system
-def test_pipeline_on_a_full_disk_fails_clearly_and_keeps_every_earlier_output(smoke_run, tmpfs):
-    c, ref, _ = smoke_run
-    mnt = tmpfs(8 * 1024)
+def _workdir_on(tmpfs, ref, kib: int = 8 * 1024):
+    """A copy of the smoke workdir on a fresh small tmpfs: (mount, workdir, its snapshot)."""
+    mnt = tmpfs(kib)
     work = mnt / "work"
     shutil.copytree(ref, work, ignore=shutil.ignore_patterns(".lock"))
-    before = _snapshot(work)
+    return mnt, work, _snapshot(work)
+
+
+def test_pipeline_on_a_full_disk_fails_clearly_and_keeps_every_earlier_output(smoke_run, tmpfs):
+    c, ref, _ = smoke_run
+    mnt, work, before = _workdir_on(tmpfs, ref)
     filler = _fill(mnt, leave=16 * 1024)  # room for a few small files, not for the plots
     with pytest.raises(atomic.WriteError) as e:
         pipeline.run_experiment(smoke_config(c.source.root), work, stages=["evaluate"])
@@ -191,10 +196,7 @@ def test_checkpoint_save_on_a_full_disk_fails_clearly_and_keeps_earlier_steps(tm
 
 def test_read_only_workdir_fails_clearly_and_changes_nothing(smoke_run, tmpfs):
     c, ref, _ = smoke_run
-    mnt = tmpfs(8 * 1024)
-    work = mnt / "work"
-    shutil.copytree(ref, work, ignore=shutil.ignore_patterns(".lock"))
-    before = _snapshot(work)
+    mnt, work, before = _workdir_on(tmpfs, ref)
     tmpfs.remount_ro()
     with pytest.raises(atomic.WriteError) as e:
         pipeline.run_experiment(smoke_config(c.source.root), work, stages=["evaluate"])

@@ -354,9 +354,10 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     save_params(run.params_path("pretrain"), params)
     vp = run.workdir / "pretrain_val.json"
     val = _read_json(vp)
+    sections = resolved_sections(config)
     run.mark("pretrain", time.perf_counter() - t0, outputs=[run.params_path("pretrain")] + ([vp] if val else []),
-             validation=val, config={k: resolved_sections(config)[k] for k in ("pretrain", "model", "augment")},
-             preprocess=resolved_sections(config)["preprocess"]["source"],
+             validation=val, config={k: sections[k] for k in ("pretrain", "model", "augment")},
+             preprocess=sections["preprocess"]["source"],
              nonfinite_points=_report_nonfinite("pretrain", tally))
     if val:
         _say("  source validation (held-out run, 3 m): untrained R@1 {:.1f}  ->  trained R@1 {:.1f}".format(
@@ -429,7 +430,7 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
                                            progress=True, mesh=mesh)
         labels.save(out)
     run.mark("pseudo_label", time.perf_counter() - t0, outputs=[out], inputs=inputs,
-             config={"pseudo": {k: p[k] for k in p}}, nonfinite_points=_report_nonfinite("pseudo_label", tally))
+             config={"pseudo": dict(p)}, nonfinite_points=_report_nonfinite("pseudo_label", tally))
     return labels
 
 
@@ -634,7 +635,7 @@ def _evaluate(proto: EvalProtocol, desc=None, inter_rank=None, intra_rank=None) 
 
 
 def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pre_cfg, gcc_params, gcc_cfg,
-                   labels=None, notes=()):
+                   labels=None, notes=(), proto: EvalProtocol | None = None):
     """Evaluates every method on the target's evaluation protocol and writes the report."""
     from geoadapt_jax import eval as ev
     from geoadapt_jax import io, report
@@ -646,7 +647,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     t0 = time.perf_counter()
     tally = io.count_nonfinite().start()
     e = resolve(config, "eval")
-    proto = eval_protocol(target, config)
+    proto = eval_protocol(target, config) if proto is None else proto
     rows, pos = proto.rows, proto.positions
     what = (f"inter-sequence protocol at {proto.radius:g} m" if proto.kind == "inter_sequence" else
             f"intra-sequence protocol (one run) at {proto.radius:g} m, {proto.time_window:g} s window")
@@ -869,6 +870,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
          f"{'' if source_val is None else f', {len(source_val)} validation scans'}; "
          f"target {config.target.name}: {len(target_view)} unlabelled training clouds, {len(target)} in all")
     want = set(stages)
+    proto = None
     if "evaluate" in want:
         proto = eval_protocol(target, config)  # a target with nothing to evaluate stops here
         _say(f"target evaluation: {proto.kind.replace('_', '-')} protocol, {int(proto.query.sum())} queries over "
@@ -914,7 +916,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     results = None
     if "evaluate" in want:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,
-                                        labels, notes=notes)
+                                        labels, notes=notes, proto=proto)
         _say(f"report: {paths['report']}  results: {paths['results']}  plots: {len(paths['plots'])} in "
              f"{run.workdir / 'plots'}")
     _say(f"done in {time.perf_counter() - t_start:.0f} s")
