@@ -4,7 +4,8 @@ Readers: ``read_kitti_bin`` (KITTI / MulRan / Wild-Places v3 scans), ``read_nclt
 (ascii, binary, binary_compressed; lying headers, odd field orders, padding and multi-count
 fields, NaN / inf, huge WIDTH / POINTS), ``read_ply``, ``read_npy_scan``, the pose files of KITTI
 (poses + calib), Wild-Places, MulRan, NCLT and ALITA, ``read_kitti_times``, ``lzf_decompress`` and
-the restricted unpickler ``data.safe_pickle``. (There is no BEV reader in the project.)
+the restricted unpickler ``data.safe_pickle``, and the KITTI BEV images and poses (``read_bev_png``,
+``read_bev_poses``).
 
 The property, for every input: the reader returns finite points ([n, 3|4] float32, n >= 1) or
 finite poses, or raises ``io.DataFormatError`` whose message names the file; never another
@@ -629,6 +630,36 @@ def pickle_files(draw):
                  else None)
 
 
+# ------------------------------------------------------------------ BEV occupancy images
+def _bev_points(counts: np.ndarray, cap: int) -> np.ndarray:
+    """The oracle of read_bev_png: k stacked points per pixel of count k (pixel and voxel loop)."""
+    m, g = counts.shape[0] // 2, io.BEV_GRID
+    rows = [((m - r + 0.5) * g, (m - c + 0.5) * g, io.BEV_GROUND_Z + (j + 0.5) * g, round(counts[r, c] * 255 / cap) / 255)
+            for r in range(counts.shape[0]) for c in range(counts.shape[1]) for j in range(int(counts[r, c]))]
+    return np.asarray(rows, np.float64).reshape(-1, 4)
+
+
+@st.composite
+def bev_pngs(draw):
+    from PIL import Image
+
+    if draw(st.integers(0, 4)) == 0:
+        return b"\x89PNG\r\n\x1a\n" + draw(st.binary(max_size=512)), None
+    side = draw(st.sampled_from([1, 3, 4, 7, 15]))
+    cap = draw(st.integers(1, 10))
+    counts = np.asarray(draw(st.lists(st.integers(0, cap), min_size=side * side, max_size=side * side))).reshape(side, side)
+    img = np.round(counts * 255.0 / cap).astype(np.uint8)
+    mode = draw(st.sampled_from(["L", "L", "L", "RGB"]))
+    buf = _pyio.BytesIO()
+    Image.fromarray(np.repeat(img[..., None], 3, 2) if mode == "RGB" else img, mode=mode).save(buf, format="PNG")
+    data, kind = draw(mutated(buf.getvalue()))
+    # The oracle holds where the image is a valid BEV image whose fullest column is the cap and
+    # whose levels pin the cap down: a column of count 1 reads round(255 / cap), which no smaller
+    # cap explains (without one, a 0/255 image is cap 1 whatever cap drew it).
+    valid = kind == "same" and mode == "L" and side % 2 == 1 and counts.max() == cap and (counts == 1).any()
+    return data, (_bev_points(counts, cap) if valid else None)
+
+
 # ------------------------------------------------------------------ the tests
 def _fuzz(n):
     return settings(max_examples=n, derandomize=True, deadline=None, database=None, print_blob=True,
@@ -698,6 +729,22 @@ def _all_cases(n):
         _pose_case(workdir, "read_nclt_poses", lambda p: io.read_nclt_poses(p["groundtruth.csv"])[1],
                    {"groundtruth.csv": data})
 
+    @_fuzz(n)
+    @given(case=bev_pngs())
+    def bev_png(workdir, case):
+        data, expected = case
+        p = _write(workdir, "000000.png", data)
+        out = run_reader("read_bev_png", p, lambda: io.read_bev_png(p), len(data))
+        if out is not None:
+            check_points(out, "read_bev_png")
+        if expected is not None:
+            np.testing.assert_allclose(out, expected, atol=1e-6)
+
+    @_fuzz(n)
+    @given(data=text_files(12))
+    def bev_poses(workdir, data):
+        _pose_case(workdir, "read_bev_poses", lambda p: io.read_bev_poses(p["pose.txt"]), {"pose.txt": data})
+
     @st.composite
     def lzf_streams(draw):
         if draw(st.booleans()):
@@ -737,7 +784,7 @@ def _all_cases(n):
             assert _equal(obj, out), (obj, out)
 
     return [kitti, nclt, pcd, ply, npy, alita, kitti_poses, kitti_times, wild_places, mulran, nclt_poses, lzf,
-            pickles]
+            pickles, bev_png, bev_poses]
 
 
 _FAST = _all_cases(FAST_EXAMPLES)

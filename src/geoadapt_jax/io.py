@@ -32,7 +32,10 @@ __all__ = [
     "count_nonfinite",
     "lzf_decompress",
     "nonfinite_dropped_count",
+    "BEV_GRID",
     "read_alita_pose",
+    "read_bev_png",
+    "read_bev_poses",
     "read_kitti_bin",
     "read_kitti_poses",
     "read_kitti_times",
@@ -820,3 +823,105 @@ def read_alita_pose(npy_path: PathLike) -> tuple[np.ndarray, float]:
     if v.size != 7 or not np.isfinite(v).all():
         raise DataFormatError(f"{p}: expected 7 finite values (x, y, z, roll, pitch, yaw, timestamp), saw {v.size}: {v[:8]}")
     return se3_from_rpy(v[3], v[4], v[5], v[:3]), float(v[6])
+
+
+# --------------------------------------------------------------------------------------------
+# Bird's-eye-view occupancy images (BEVPlace's KITTI BEV images)
+
+BEV_GRID = 0.4  # metres: the pixel pitch and the voxel height of a BEV occupancy image
+BEV_SIZE = 151  # pixels a side; the sensor sits at the centre pixel (75, 75)
+BEV_GROUND_Z = -1.73  # metres: the ground under a KITTI HDL-64E in its velodyne frame (mounted 1.73 m up)
+BEV_MAX_COUNT = 10  # the generator caps a column at 10 occupied voxels
+_BEV_MAX_PIXELS = 4096 * 4096
+
+
+def _bev_cap(path: pathlib.Path, levels: np.ndarray) -> int:
+    """The count cap c of an image: every level v is round(k * 255 / c) for an integer k <= c.
+
+    The generator scales each image so that its fullest column reads 255; the smallest c that
+    explains every level is the image's fullest count (10 for almost every KITTI image).
+    """
+    v = levels.astype(np.float64)
+    for c in range(1, BEV_MAX_COUNT + 1):
+        k = np.round(v * c / 255.0)
+        if np.all(np.abs(k * 255.0 / c - v) <= 0.51):
+            return c
+    raise DataFormatError(
+        f"{path}: expected a BEV occupancy image whose grey levels are multiples of 255 / c for a count cap c of "
+        f"1..{BEV_MAX_COUNT}, saw levels {levels[:12].tolist()}{' ...' if levels.size > 12 else ''}"
+    )
+
+
+def read_bev_png(path: PathLike, *, ground_z: float = BEV_GROUND_Z, grid: float = BEV_GRID) -> np.ndarray:
+    """A BEV occupancy image (BEVPlace's KITTI format) -> a 2.5D cloud [n, 4] float32.
+
+    The image (8-bit grey, square, odd side S, sensor at the centre pixel m = S // 2) counts the
+    occupied ``grid``-metre voxels of each ``grid`` x ``grid`` column of one scan, scaled so that
+    the fullest column reads 255. Pixel (row r, column c) is the column at
+        x = (m - r + 0.5) * grid   (up in the image is forward, +x)
+        y = (m - c + 0.5) * grid   (left is +y)
+    in the velodyne frame. A column of count k becomes k points at z = ground_z + (j + 0.5) * grid,
+    j = 0..k-1 (the voxels stacked upward from the ground: heights are not in the image, only how
+    many voxels a column holds). The count is recovered from the grey level v as
+    k = round(v * cap / 255), with ``cap`` the smallest count cap (1..10) that explains every level
+    of the image (see ``_bev_cap``). The fourth column is v / 255 (a normalised occupancy, in
+    place of an intensity; the models ignore it).
+
+    Errors (DataFormatError, naming the file): not a PNG, not 8-bit greyscale, not square with an
+    odd side, grey levels that are no image's counts, or no occupied column.
+    """
+    p = _existing(path, "BEV occupancy PNG")
+    with open(p, "rb") as f:
+        head = f.read(8)
+    if head != b"\x89PNG\r\n\x1a\n":
+        raise DataFormatError(f"{p}: expected a PNG file (signature 89 50 4E 47 0D 0A 1A 0A), saw {head.hex(' ')}")
+    from PIL import Image  # pillow: matplotlib's own image dependency
+
+    try:
+        with Image.open(p) as im:
+            mode, size = im.mode, im.size
+            if size[0] * size[1] > _BEV_MAX_PIXELS:
+                raise DataFormatError(f"{p}: expected a BEV image of at most {_BEV_MAX_PIXELS} pixels, the header says {size}")
+            if mode != "L":
+                raise DataFormatError(f"{p}: expected an 8-bit greyscale PNG (mode 'L'), saw mode {mode!r}")
+            img = np.asarray(im, dtype=np.uint8)
+    except DataFormatError:
+        raise
+    except Exception as e:  # truncated / corrupt PNG: PIL raises OSError, SyntaxError, ValueError, zlib.error ...
+        raise DataFormatError(f"{p}: damaged or truncated PNG ({type(e).__name__}: {e})") from None
+    if img.ndim != 2 or img.shape[0] != img.shape[1] or img.shape[0] % 2 == 0:
+        raise DataFormatError(f"{p}: expected a square image with an odd side (sensor at the centre pixel), saw {img.shape}")
+    rows, cols = np.nonzero(img)
+    if rows.size == 0:
+        raise DataFormatError(f"{p}: expected at least one occupied column, the image is all zero")
+    v = img[rows, cols]
+    cap = _bev_cap(p, np.unique(v))
+    count = np.maximum(np.round(v.astype(np.float64) * cap / 255.0).astype(np.int64), 1)
+    m = img.shape[0] // 2
+    x = (m - rows + 0.5) * grid
+    y = (m - cols + 0.5) * grid
+    rep = np.repeat(np.arange(count.size), count)
+    level = np.arange(rep.size) - np.repeat(np.cumsum(count) - count, count)
+    out = np.empty((rep.size, 4), np.float32)
+    out[:, 0] = x[rep]
+    out[:, 1] = y[rep]
+    out[:, 2] = ground_z + (level + 0.5) * grid
+    out[:, 3] = v[rep] / 255.0
+    return out
+
+
+def read_bev_poses(path: PathLike, *, expected_count: int | None = None) -> np.ndarray:
+    """BEVPlace's ``pose.txt`` (12 floats a line, row-major 3x4 T_world_velo) -> [S, 4, 4] float64.
+
+    Unlike KITTI's poses.txt these are the velodyne's poses (x forward), not cam0's.
+    """
+    p = _existing(path, "BEV pose.txt")
+    rows = _numeric_rows(p, 12, "row-major 3x4 velodyne pose")
+    _check_count(p, rows.shape[0], expected_count, "poses (one per image)")
+    T = _finite_poses(p, _rows_to_T(rows))
+    R = T[:, :3, :3]
+    err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero(err > 1e-3)
+    if bad.size:
+        raise DataFormatError(f"{p}: expected rotations (orthonormal 3x3 blocks), row {int(bad[0]) + 1} is off by {err[bad[0]]:.2g}")
+    return T

@@ -89,6 +89,7 @@ def _loader(kind: str):
     loaders = {
         "synthetic": data.load_synthetic,
         "kitti": data.load_kitti,
+        "kitti_bev": data.load_kitti_bev,
         "mulran": data.load_mulran,
         "nclt": data.load_nclt,
         "alita": data.load_alita,
@@ -585,29 +586,40 @@ def _pair_distances(desc, proto: EvalProtocol, rng, max_pairs=20000):
     return d(pos_pairs), d(neg_pairs)
 
 
-def _top1_pr(desc, proto: EvalProtocol):
+def _top1_pr(desc, proto: EvalProtocol, top1=None):
     """Precision-recall of top-1 retrieval over every ordered (database run, query run) pair,
-    queries pooled (inter-sequence)."""
+    queries pooled (inter-sequence).
+
+    top1: for a method that ranks rather than compares descriptors (SGV, ScanContext), the
+    list of (q_rows [Q], db_rows [B], idx [Q] into db_rows, dist [Q]) its rank function saw, one
+    per run pair, with dist its top-1 distance (smaller = more alike; -score for SGV); default
+    L2 retrieval on ``desc``.
+    """
     from geoadapt_jax.eval import retrieval_precision_recall, topk_neighbours
 
+    if top1 is None:
+        top1 = []
+        run_ids = proto.run_ids
+        runs = np.unique(run_ids)
+        for i in runs:
+            db = np.flatnonzero((run_ids == i) & proto.database)
+            if not db.size:
+                continue
+            for j in runs:
+                if i == j:
+                    continue
+                q = np.flatnonzero((run_ids == j) & proto.query)
+                if not q.size:
+                    continue
+                idx, dist = topk_neighbours(desc[q], desc[db], 1)
+                top1.append((q, db, idx[:, 0], dist[:, 0]))
     d1, g1, rev = [], [], []
-    pos, run_ids = proto.positions, proto.run_ids
-    runs = np.unique(run_ids)
-    for i in runs:
-        db = np.flatnonzero((run_ids == i) & proto.database)
-        if not db.size:
-            continue
-        for j in runs:
-            if i == j:
-                continue
-            q = np.flatnonzero((run_ids == j) & proto.query)
-            if not q.size:
-                continue
-            idx, dist = topk_neighbours(desc[q], desc[db], 1)
-            geo = np.linalg.norm(pos[q, None, :2] - pos[None, db, :2], axis=-1)
-            d1.append(dist[:, 0])
-            g1.append(geo[np.arange(q.size), idx[:, 0]])
-            rev.append(geo.min(axis=1) <= proto.t_pos)
+    pos = proto.positions
+    for q, db, idx, dist in top1:
+        geo = np.linalg.norm(pos[q, None, :2] - pos[None, db, :2], axis=-1)
+        d1.append(np.asarray(dist, np.float64))  # inf (an empty slot): never predicted positive
+        g1.append(geo[np.arange(q.size), np.maximum(np.asarray(idx), 0)])
+        rev.append(geo.min(axis=1) <= proto.t_pos)
     return retrieval_precision_recall(np.concatenate(d1), np.concatenate(g1), np.concatenate(rev), t_pos=proto.t_pos,
                                       t_neg=proto.t_neg)
 
@@ -673,17 +685,24 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
 
     # SGV re-ranking of the top-k by the SGV score; local features come from the source local
     # decoder, which adaptation leaves untouched, so both re-rankings use the same features.
+    # Top-1 of each run pair of the ranking methods (SGV, ScanContext), for their inter-sequence
+    # precision-recall curves: {method: [(q_rows, db_rows, idx, dist)]}.
+    top1: dict[str, list] = {}
     k_sgv = int(e["sgv_top_k"])
     if e["sgv"] and "source_only" in emb:
         src = emb["source_only"]
-        sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(gcc_cfg.num_iters), num_corr=int(gcc_cfg.num_corr))
+        # SpectralGV's re-ranking: its iterations and feature normalisation, the GCC's d_thr and
+        # correspondence count.
+        sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e["sgv_num_iters"]),
+                   num_corr=int(gcc_cfg.num_corr), normalize=e["sgv_normalize"])
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
             desc = emb[name]["global"]
 
-            def inter_rank(q_rows, db_rows, depth, desc=desc):
+            def inter_rank(q_rows, db_rows, depth, desc=desc, seen=top1.setdefault(f"{name}_sgv", [])):
                 idx, _ = ev.topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k_sgv))
                 rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
                                    src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
+                seen.append((q_rows, db_rows, rr.rankings[:, 0], -rr.scores[:, 0].astype(np.float64)))
                 return rr.rankings[:, :depth]
 
             def intra_rank(q_rows, db_valid, depth, desc=desc):
@@ -699,8 +718,9 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         sc_cfg = sc.ScanContextConfig(max_range=float(e["scancontext_max_range"]))
         scs = sc.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
 
-        def sc_inter(q_rows, db_rows, depth):
+        def sc_inter(q_rows, db_rows, depth, seen=top1.setdefault("scancontext", [])):
             m = sc.retrieve(scs[q_rows], scs[db_rows], sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates))
+            seen.append((q_rows, db_rows, np.asarray(m.idx)[:, 0], np.asarray(m.dist, np.float64)[:, 0]))
             return np.asarray(m.idx)[:, :depth]
 
         def sc_intra(q_rows, db_valid, depth):
@@ -712,15 +732,14 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
 
     # Pseudo-label quality against ground truth: a diagnostic, reported only.
     stats = None
-    extras: dict = {"protocol": proto.describe(k_sgv)}
+    extras: dict = {"protocol": proto.describe(k_sgv), "shift": report.paper_shift(config.target)}
     if labels is not None:
+        # Ground truth read here only, after every training stage, for the report.
         train = target.subset("train")
         stats = pl.statistics(labels, train.positions(), t_pos=proto.t_pos, t_neg=proto.t_neg)
-        tpos = train.positions()
-        anc, slot = np.nonzero(np.asarray(labels.positive))
-        cand = np.asarray(labels.candidates)[anc, slot]
-        extras["pseudo_label_distances"] = np.linalg.norm(tpos[anc, :2] - tpos[cand, :2], axis=1)
-        extras["t_pos"] = proto.t_pos
+        extras["pseudo_label_distances"], extras["pseudo_negative_distances"] = pseudo_label_distances(
+            labels, train.positions())
+        extras["t_pos"], extras["t_neg"] = proto.t_pos, proto.t_neg
     if notes:
         extras["notes"] = "\n".join(notes)
     if "source_only" in emb and "geoadapt" in emb:
@@ -728,12 +747,14 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
             "before": _pair_distances(emb["source_only"]["global"], proto, np.random.default_rng(0)),
             "after": _pair_distances(emb["geoadapt"]["global"], proto, np.random.default_rng(0)),
         }
-    for name in emb:
-        if proto.kind == "inter_sequence":
-            c = _top1_pr(emb[name]["global"], proto)
+    if proto.kind == "inter_sequence":
+        for name in methods:
+            if name not in emb and name not in top1:
+                continue
+            c = _top1_pr(emb[name]["global"] if name in emb else None, proto, top1.get(name))
             curves[name] = (c.precision, c.recall)
             methods[name]["F1max"] = float(ev.f1_max(c)[0])
-    extras["pr_curves"] = {name: curves[name] for name in emb if name in curves}
+    extras["pr_curves"] = {name: curves[name] for name in methods if name in curves}
     if "source_only" in emb:
         extras["pairs"] = _example_pairs(emb["source_only"], proto, gcc_params, gcc_cfg,
                                          k=int(resolve(config, "pseudo")["k"]))
@@ -763,6 +784,23 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]], config={"eval": e},
              protocol=proto.kind, nonfinite_points=nonfinite)
     return results, paths
+
+
+def pseudo_label_distances(labels, positions):
+    """Ground-truth distances of the pseudo-labelled pairs of the anchors kept for training.
+
+    Args:
+      labels: ``pseudo_labels.PseudoLabels``.
+      positions: [num_clouds, 2|3] float, metres, indexed by cloud id.
+
+    Returns:
+      (positives [P], negatives [M]) float64 metres, anchor to candidate (the listed,
+      scored negatives), the pairs and distances ``pseudo_labels.statistics`` counts.
+    """
+    p = np.asarray(positions, np.float64)
+    keep = ~np.asarray(labels.excluded, bool)
+    d = np.linalg.norm(p[np.asarray(labels.anchors)][:, None, :] - p[np.asarray(labels.candidates)], axis=-1)
+    return d[np.asarray(labels.positive, bool) & keep[:, None]], d[np.asarray(labels.negative, bool) & keep[:, None]]
 
 
 def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg, others=None) -> dict:

@@ -31,6 +31,7 @@ __all__ = [
     "load_alita",
     "load_folder",
     "load_kitti",
+    "load_kitti_bev",
     "load_mulran",
     "load_nclt",
     "load_synthetic",
@@ -235,6 +236,55 @@ def load_kitti(root, sequences: Sequence[str | int] | None = None, name: str = "
         splits={"train": np.arange(n)},
         poses=np.concatenate(poses) if all(has) else None,
         meta={"preset": "kitti", "eval_radius": 3.0, "time_window": 30.0, "missing_sequences": missing},
+    )
+
+
+# -------------------------------------------------------------------------------- KITTI BEV
+KITTI_BEV_LAYOUT = """  ROOT/imgs/%06d.png   one 151 x 151 8-bit grey occupancy image per Velodyne scan (frame number)
+  ROOT/pose.txt        one row per image in frame order: 12 floats, row-major 3x4 T_world_velo"""
+KITTI_BEV_SOURCE = ("BEVPlace's published KITTI odometry BEV images (one folder per sequence, e.g. "
+                    "KITTI/05/imgs and KITTI/05/pose.txt)")
+
+
+def load_kitti_bev(root, name: str | None = None) -> ScanDataset:
+    """One KITTI sequence as BEV occupancy images (BEVPlace's format): a one-run dataset.
+
+    Each image is read by ``io.read_bev_png`` as a 2.5D cloud in the velodyne frame; poses are
+    pose.txt's T_world_velo (indexed by the frame number in the file name, so a folder holding
+    only some frames works); times are frame x 0.1 s (KITTI's Velodyne runs at 10 Hz and the
+    images carry no clock). Splits: {"train": all}; evaluated with the intra-sequence protocol
+    (3 m, 30 s). ``name`` defaults to "kitti_bev_<folder name>".
+    """
+    root = Path(root)
+    img_dir, pose_file = root / "imgs", root / "pose.txt"
+    scans = _files(img_dir, ".png")
+    if not scans:
+        raise _missing("KITTI BEV", img_dir, "no .png images", KITTI_BEV_LAYOUT, KITTI_BEV_SOURCE)
+    try:
+        frames = np.array([int(p.stem) for p in scans], np.int64)
+    except ValueError:
+        raise _missing("KITTI BEV", img_dir, "image names must be frame numbers (%06d.png)", KITTI_BEV_LAYOUT,
+                       KITTI_BEV_SOURCE) from None
+    order = np.argsort(frames)
+    scans, frames = [scans[i] for i in order], frames[order]
+    io = _io()
+    poses = None
+    if pose_file.is_file():
+        poses = io.read_bev_poses(pose_file)
+        if frames[-1] >= len(poses):
+            raise io.DataFormatError(f"{pose_file}: {len(poses)} poses, but image frame {frames[-1]} exists in {img_dir}")
+        poses = poses[frames]
+    n = len(scans)
+    return ScanDataset(
+        name=name or "kitti_bev_" + (re.sub(r"\W+", "_", root.name) or "seq"),
+        paths=[str(p) for p in scans],
+        timestamps=frames * KITTI_FRAME_PERIOD_S,
+        sequence=np.zeros(n, np.int64),
+        names=(root.name,),
+        reader=io.read_bev_png,
+        splits={"train": np.arange(n)},
+        poses=poses,
+        meta={"preset": "kitti_bev", "eval_radius": 3.0, "time_window": 30.0},
     )
 
 

@@ -18,6 +18,7 @@ Per-dataset presets (``PreprocessConfig.for_dataset``), voxel size and ranges in
 | alita | 0.1 | 0.5-100 | 4096 | 65536 | VLP-16 |
 | wild_places | 0.5 | 0.1-180 | 4096 | 131072 | the Wild-Places/LoGG3D-Net setting; submaps are dense |
 | synthetic | 0.5 | 0.1-100 | 1024 | 65536 | the simulated demo (~1-4k voxels a scan) |
+| kitti_bev | 0.4 | 0.1-45 | 4096 | 16384 | BEV images lifted by io.read_bev_png: already on a 0.4 m grid, ~5k points, +-30 m |
 
 The 1 m minimum range drops returns from the vehicle itself; 4096 points (not LoGG3D-Net's
 35,000 voxels) is what a padded-point encoder can afford. Intensity is ignored everywhere
@@ -107,6 +108,7 @@ _PRESETS = {
     "alita": PreprocessConfig(0.1, 0.5, 100.0, 4096, 65536),
     "wild_places": PreprocessConfig(0.5, 0.1, 180.0, 4096, 131072),
     "synthetic": PreprocessConfig(0.5, 0.1, 100.0, 1024, 65536),
+    "kitti_bev": PreprocessConfig(0.4, 0.1, 45.0, 4096, 16384),
 }
 
 
