@@ -180,3 +180,12 @@ def test_load_kitti_bev_some_frames_and_errors(tmp_path):
         data.load_kitti_bev(tmp_path)
     with pytest.raises(data.DatasetNotFoundError, match="no .png images"):
         data.load_kitti_bev(tmp_path / "nothing")
+
+
+@needs_bev
+def test_a_bev_sequence_folder_opens_as_a_folder_without_its_poses_unless_asked():
+    ds = data.load_folder(BEV / "05")
+    assert len(ds) == 2761 and ds.poses is None and ds.reader is io.read_bev_png
+    with_poses = data.load_folder(BEV / "05", poses=BEV / "05" / "pose.txt")
+    np.testing.assert_allclose(with_poses.poses, io.read_bev_poses(BEV / "05" / "pose.txt"))
+    assert data.load_kitti_bev(BEV / "05", poses=False).poses is None

@@ -246,14 +246,15 @@ KITTI_BEV_SOURCE = ("BEVPlace's published KITTI odometry BEV images (one folder 
                     "KITTI/05/imgs and KITTI/05/pose.txt)")
 
 
-def load_kitti_bev(root, name: str | None = None) -> ScanDataset:
+def load_kitti_bev(root, name: str | None = None, poses=True) -> ScanDataset:
     """One KITTI sequence as BEV occupancy images (BEVPlace's format): a one-run dataset.
 
     Each image is read by ``io.read_bev_png`` as a 2.5D cloud in the velodyne frame; poses are
     pose.txt's T_world_velo (indexed by the frame number in the file name, so a folder holding
     only some frames works); times are frame x 0.1 s (KITTI's Velodyne runs at 10 Hz and the
     images carry no clock). Splits: {"train": all}; evaluated with the intra-sequence protocol
-    (3 m, 30 s). ``name`` defaults to "kitti_bev_<folder name>".
+    (3 m, 30 s). ``name`` defaults to "kitti_bev_<folder name>". ``poses``: True reads ROOT/pose.txt
+    when present, False reads none (an unlabelled run), or the path of another pose file.
     """
     root = Path(root)
     img_dir, pose_file = root / "imgs", root / "pose.txt"
@@ -268,8 +269,13 @@ def load_kitti_bev(root, name: str | None = None) -> ScanDataset:
     order = np.argsort(frames)
     scans, frames = [scans[i] for i in order], frames[order]
     io = _io()
+    if poses is not True and poses is not False:
+        pose_file = Path(poses)
+        if not pose_file.is_file():
+            raise _missing("KITTI BEV", pose_file, "poses file not found", KITTI_BEV_LAYOUT, KITTI_BEV_SOURCE)
+    want_poses = poses is not False and pose_file.is_file()
     poses = None
-    if pose_file.is_file():
+    if want_poses:
         poses = io.read_bev_poses(pose_file)
         if frames[-1] >= len(poses):
             raise io.DataFormatError(f"{pose_file}: {len(poses)} poses, but image frame {frames[-1]} exists in {img_dir}")
@@ -705,6 +711,8 @@ def load_synthetic(root) -> ScanDataset:
 # ----------------------------------------------------------------------------------- folder
 FOLDER_LAYOUT = """  DIR/<name>.{bin,pcd,ply,npy}   one scan a file (.bin: float32 x, y, z, intensity), ordered by
                                  numeric name, else by name
+  or DIR/imgs/%06d.png           a KITTI BEV sequence (see load_kitti_bev; its pose.txt is read
+                                 only when passed as the poses file)
   optional times: a text file, one time (s) a line, or an array
   optional poses: a text file of KITTI rows (12 floats a line: 3x4 T_world_sensor, one a scan)
                   or a CSV t, x, y, z, qx, qy, qz, qw (header optional; matched by nearest time)"""
@@ -771,6 +779,9 @@ def load_folder(dir, poses=None, times=None, suffix: str | None = None, max_dt: 
     if not d.is_dir():
         raise _missing("folder", d, "not a directory", FOLDER_LAYOUT, FOLDER_SOURCE)
     files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in _SCAN_SUFFIXES]
+    if not files and times is None and _files(d / "imgs", ".png"):
+        # A KITTI BEV sequence folder (imgs/ + pose.txt): its own loader, its poses only when asked.
+        return load_kitti_bev(d, name=name, poses=False if poses is None else poses)
     if suffix is not None:
         suffix = suffix if suffix.startswith(".") else "." + suffix
         files = [p for p in files if p.suffix.lower() == suffix.lower()]
