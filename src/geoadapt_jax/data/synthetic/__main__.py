@@ -7,6 +7,7 @@
   python -m geoadapt_jax.data.synthetic --world forest --sensor vlp16 --layout wild_places \
       --env Karawatha --runs 2 --scans-per-run 60 --out DIR        # load_wild_places(DIR/forest_vlp16, "Karawatha")
   python -m geoadapt_jax.data.synthetic --demo --out DIR
+  python -m geoadapt_jax.data.synthetic --demo --revisit-changes v1 --out DIR   # generator version 1's worlds
 
 Prints the dataset directory (DIR/<world>_<sensor>), the root to give the layout's loader.
 """
@@ -18,6 +19,7 @@ import sys
 
 from geoadapt_jax.data.synthetic.generate import LAYOUT_CHOICES, generate_dataset, generate_demo
 from geoadapt_jax.data.synthetic.layouts import WILD_PLACES_ENVS, WILD_PLACES_VERSIONS
+from geoadapt_jax.data.synthetic.revisits import GROUPS, PRESET_CHOICES
 from geoadapt_jax.data.synthetic.sensors import SENSORS
 from geoadapt_jax.data.synthetic.worlds import WORLDS
 
@@ -37,11 +39,18 @@ def main(argv=None) -> int:
                    help="Wild-Places environment (wild_places layouts only; default Forest, the demo's)")
     p.add_argument("--wild-places-version", choices=WILD_PLACES_VERSIONS, default=None,
                    help="Wild-Places layout version (default v2; --layout wild_places_v3 is the same as v3)")
+    p.add_argument("--revisit-changes", default="realistic", metavar="SPEC",
+                   help=f"what differs between runs: {' | '.join(PRESET_CHOICES)} (v1 and none: generator version "
+                        f"1's datasets), or groups of {', '.join(GROUPS)} joined by '+' (default realistic: all)")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset made with other parameters")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     if a.demo:
-        for role, path in generate_demo(a.out, seed=a.seed, progress=not a.quiet).items():
+        try:
+            paths = generate_demo(a.out, seed=a.seed, progress=not a.quiet, revisit_changes=a.revisit_changes)
+        except (ValueError, FileExistsError) as e:
+            p.error(str(e))
+        for role, path in paths.items():
             print(f"{role}: {path}")
         return 0
     if a.world is None or a.sensor is None:
@@ -49,7 +58,7 @@ def main(argv=None) -> int:
     try:
         path = generate_dataset(a.world, a.sensor, a.runs, a.scans_per_run, a.seed, a.out, layout=a.layout,
                                 env=a.env, wild_places_version=a.wild_places_version, overwrite=a.overwrite,
-                                progress=not a.quiet)
+                                progress=not a.quiet, revisit_changes=a.revisit_changes)
     except (ValueError, FileExistsError) as e:
         p.error(str(e))
     print(path)

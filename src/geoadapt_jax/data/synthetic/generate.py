@@ -7,6 +7,10 @@ Karawatha) layout (`layouts.py`), plus meta.json. It is deterministic for a seed
 and resumable: meta.json carries a hash of every parameter; a complete dataset with the same
 hash is skipped, a partial one continues with the scans whose files are missing (files are
 written atomically, so an existing file is whole).
+
+What differs between the runs of a world is `revisit_changes` (`revisits`): "realistic" (the
+default, generator version 2) or "v1", which writes generator version 1's datasets byte for
+byte under their old parameter hash, so datasets and results made before stay reproducible.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from geoadapt_jax.data.synthetic.layouts import (
     DATASET_SENSORS, LAYOUT_NAMES, WILD_PLACES_ENVS, WILD_PLACES_VERSIONS, make_layout,
 )
 from geoadapt_jax.data.synthetic.raycast import CastConfig, ScanCaster
+from geoadapt_jax.data.synthetic.revisits import RevisitChanges, get_revisit_changes
 from geoadapt_jax.data.synthetic.sensors import SENSORS, Sensor, get_sensor
 from geoadapt_jax.data.synthetic.trajectory import held_out_regions, make_runs
 from geoadapt_jax.data.synthetic.worlds import DEFAULT_ROUTE_LENGTH, WORLDS, make_world
@@ -36,7 +41,7 @@ from geoadapt_jax.locking import FolderLock
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: changes between runs (revisits); revisit_changes="v1" writes version 1
 # Version of the writers of the layouts added after the first two (MulRan, NCLT, ALITA, the
 # real Wild-Places names); hashed only for those, so the default datasets keep their hashes.
 LAYOUT_VERSION = 1
@@ -81,7 +86,7 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
                      out: str | pathlib.Path, *, layout: str | None = None, env: str | None = None,
                      wild_places_version: str | None = None, config: CastConfig = CastConfig(),
                      route_length: float | None = None, overwrite: bool = False,
-                     progress: bool = True) -> pathlib.Path:
+                     progress: bool = True, revisit_changes: str | RevisitChanges | None = None) -> pathlib.Path:
     """Writes ``out/<world>_<sensor>/`` and returns that path.
 
     Args:
@@ -100,7 +105,11 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
       route_length: metres of route in the generated world (default `route_length_for`).
       overwrite: replace a dataset written with other parameters (otherwise that is an error).
       progress: show a tqdm bar.
+      revisit_changes: what differs between runs (`revisits.get_revisit_changes`): "realistic"
+        (default), "v1" / "none" (generator version 1's datasets, byte for byte and under their
+        old hash), or groups joined by "+" ("trees+sensor"). Recorded in meta.json.
     """
+    changes = get_revisit_changes(revisit_changes)
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; expected one of {WORLDS}")
     sensor = get_sensor(sensor)
@@ -119,7 +128,11 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
         log.warning("%s layout written with the %s sensor; the real dataset was recorded with %s", layout,
                     sensor.name, own)
     route_length = float(route_length_for(scans_per_run) if route_length is None else route_length)
-    params = {"version": GENERATOR_VERSION, "world": world, "sensor": dataclasses.asdict(sensor),
+    # Version 1's parameters are hashed as they were, so its datasets keep their hashes.
+    version = GENERATOR_VERSION if changes.groups else 1
+    if changes.groups:
+        extra["revisit_changes"] = changes.name
+    params = {"version": version, "world": world, "sensor": dataclasses.asdict(sensor),
               "runs": int(runs), "scans_per_run": int(scans_per_run), "seed": int(seed), "layout": layout,
               "config": dataclasses.asdict(config), "route_length": route_length, **extra}
     digest = params_hash(params)
@@ -130,7 +143,8 @@ def generate_dataset(world: str, sensor: str | Sensor, runs: int, scans_per_run:
     with FolderLock(root, "dataset folder", lock_file=root.parent / f".{root.name}.lock").acquire(wait=True):
         return _generate_locked(root, world=world, seed=seed, route_length=route_length, layout=layout, runs=runs,
                                 scans_per_run=scans_per_run, sensor=sensor, config=config, writer=writer,
-                                digest=digest, extra=extra, overwrite=overwrite, progress=progress)
+                                digest=digest, extra=extra, overwrite=overwrite, progress=progress,
+                                changes=changes, version=version)
 
 
 def _complete(root: pathlib.Path, digest: str) -> bool:
@@ -146,8 +160,14 @@ def _temps_only(folder: pathlib.Path) -> bool:
     return all(atomic.is_temp_name(p.name) for p in folder.iterdir())
 
 
+def _describe(meta: dict) -> str:
+    """The parameters a meta.json names, for an error message."""
+    keys = ("world", "sensor", "seed", "runs", "scans_per_run", "layout", "generator_version", "revisit_changes")
+    return ", ".join(f"{k}={meta[k]}" for k in keys if k in meta) or "unreadable meta.json"
+
+
 def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, runs, scans_per_run, sensor, config,
-                     writer, digest, extra, overwrite, progress) -> pathlib.Path:
+                     writer, digest, extra, overwrite, progress, changes, version) -> pathlib.Path:
     meta_path = root / "meta.json"
     if root.is_dir():
         for d in [root, *(q for q in root.rglob("*") if q.is_dir())]:
@@ -161,22 +181,32 @@ def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, r
             return root
         if old.get("params_hash") != digest:
             if not overwrite:
+                was = _describe(old) + ("" if "revisit_changes" in old else ", revisit_changes=v1")
+                want = (f"world={world}, sensor={sensor.name}, seed={seed}, runs={runs}, scans_per_run={scans_per_run}, "
+                        f"layout={layout}, generator_version={version}, revisit_changes={changes.name}")
                 raise FileExistsError(
                     f"{root} holds a synthetic dataset made with other parameters (params_hash "
-                    f"{old.get('params_hash')}, wanted {digest}); pass overwrite=True (--overwrite) to replace it")
+                    f"{old.get('params_hash')}: {was}; wanted {digest}: {want}). To keep it, write the new one "
+                    f"to another --out folder, or ask for the same parameters (a dataset of generator version 1 "
+                    f"is revisit_changes='v1', --revisit-changes v1); to replace it, pass overwrite=True "
+                    f"(--overwrite)")
             shutil.rmtree(root)
     elif root.exists() and not _temps_only(root):
         if not overwrite:
             raise FileExistsError(f"{root} exists, is not empty and has no meta.json; refusing to write into it")
         shutil.rmtree(root)
 
-    w = make_world(world, seed, route_length=route_length)
+    w = make_world(world, seed, route_length=route_length, revisit_changes=changes)
     trajectories = make_runs(w, runs, scans_per_run, seed, sensor)
     meta = {"world": world, "sensor": sensor.name, "seed": int(seed), "runs": int(runs),
             "scans_per_run": int(scans_per_run), "test_regions": held_out_regions(w, scans_per_run),
-            "params_hash": digest, "layout": layout, "generator_version": GENERATOR_VERSION, "complete": False}
-    if extra:
-        meta.update(extra, run_names=writer.run_names)
+            "params_hash": digest, "layout": layout, "generator_version": version, "complete": False}
+    layout_extra = {k: v for k, v in extra.items() if k != "revisit_changes"}
+    if layout_extra:
+        meta.update(layout_extra, run_names=writer.run_names)
+    if changes.groups:
+        meta["revisit_changes"] = changes.name
+        meta["revisits"] = [_run_record(w, r, run) for r, run in enumerate(trajectories)]
     atomic.write_bytes(meta_path, json.dumps(meta, indent=1).encode())
     base_key = jax.random.key(seed)
     counts = []
@@ -187,7 +217,7 @@ def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, r
             bar.update(scans_per_run - len(todo))
             if todo:
                 prims, valid = w.primitives_for_run(r)
-                caster = ScanCaster(prims, valid, w.terrain, sensor, config)
+                caster = ScanCaster(prims, valid, w.terrain_for_run(r), sensor, config, effects=run.sensor)
                 run_key = jax.random.fold_in(base_key, r)
                 keys = (jax.random.fold_in(run_key, i) for i in todo)
                 for i, scan in zip(todo, caster.cast_many((run.poses[i] for i in todo), keys)):
@@ -208,9 +238,29 @@ def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, r
     return root
 
 
-def generate_demo(out: str | pathlib.Path, *, seed: int = 0, progress: bool = True) -> dict[str, pathlib.Path]:
+def _run_record(world, r: int, run) -> dict:
+    """What run `r` changed, for meta.json: its sensor's offsets and the scene's changed counts."""
+    from geoadapt_jax.data.synthetic.primitives import CLUTTER, PEDESTRIAN, TRAFFIC, TREE_NEW
+
+    prims, valid = world.primitives_for_run(r)
+    base = world.primitives.count
+    e = run.sensor
+    return {"mount_offset_m": round(e.mount_offset, 6), "tilt_deg": [round(v, 6) for v in e.tilt_deg],
+            "range_noise_scale": round(e.range_noise_scale, 6), "extra_dropout": round(e.extra_dropout, 6),
+            "lateral_offset_m": {"mean": round(float(np.mean(run.offset)), 4),
+                                 "min": round(float(np.min(run.offset)), 4), "max": round(float(np.max(run.offset)), 4)},
+            "absent_base_primitives": int(np.sum(~valid[:base])),
+            "added": {name: int(np.sum(valid[base:] & (prims.change[base:] == c)))
+                      for name, c in (("saplings", TREE_NEW), ("traffic", TRAFFIC), ("pedestrians", PEDESTRIAN),
+                                      ("branches", CLUTTER))}}
+
+
+def generate_demo(out: str | pathlib.Path, *, seed: int = 0, progress: bool = True,
+                  revisit_changes: str | RevisitChanges | None = None) -> dict[str, pathlib.Path]:
     """The embedded default: urban HDL-64E source (4 x 500 scans) and forest VLP-16 target (4 x 500).
 
+    revisit_changes: as in `generate_dataset` ("realistic" by default; "v1" for version 1's).
     Returns {"source": path, "target": path}.
     """
-    return {role: generate_dataset(w, s, r, n, seed, out, progress=progress) for role, (w, s, r, n) in DEMO.items()}
+    return {role: generate_dataset(w, s, r, n, seed, out, progress=progress, revisit_changes=revisit_changes)
+            for role, (w, s, r, n) in DEMO.items()}

@@ -29,7 +29,7 @@ from geoadapt_jax.data.synthetic.worlds import make_world  # noqa: E402
 
 _COLOURS = {"asphalt": "0.3", "concrete": "0.55", "brick": "#b5651d", "glass": "#6fa8dc", "metal": "#cc0000",
             "painted": "#f1c232", "bark": "#5b3a1a", "foliage": "#38761d", "wood": "#8b5a2b", "rock": "0.45",
-            "soil": "#a0855b", "grass": "#93c47d"}
+            "soil": "#a0855b", "grass": "#93c47d", "cloth": "#8e44ad"}
 
 
 def _footprints(prims) -> list[np.ndarray]:

@@ -31,13 +31,15 @@ KIND_SLAB = np.array([[1, 1, 1], [0, 0, 1], [0, 0, 0]], np.float32)
 MATERIALS: dict[str, float] = {
     "asphalt": 0.10, "concrete": 0.40, "brick": 0.30, "glass": 0.08, "metal": 0.55,
     "painted": 0.60, "bark": 0.28, "foliage": 0.45, "wood": 0.33, "rock": 0.30,
-    "soil": 0.22, "grass": 0.35,
+    "soil": 0.22, "grass": 0.35, "cloth": 0.35,
 }
 MATERIAL_IDS = {name: i for i, name in enumerate(MATERIALS)}
 REFLECTIVITY = np.array(list(MATERIALS.values()), np.float32)
 
-# Per-run change classes (see `worlds.world_for_run`).
+# Per-run change classes (see `World.primitives_for_run` and `revisits`): the first four are in
+# every world; the others are added to a run's scene by the revisit changes.
 STATIC, CAR, BUSH, CANOPY = 0, 1, 2, 3
+TREE_NEW, TRAFFIC, PEDESTRIAN, CLUTTER = 4, 5, 6, 7
 
 
 class Primitives(NamedTuple):
@@ -48,7 +50,8 @@ class Primitives(NamedTuple):
     half: [P, 3] float64, half-extents (box) / radii (cylinder x, y; half-length z) / semi-axes.
     kind: [P] int32, BOX, CYLINDER or ELLIPSOID.
     material: [P] int32, index into MATERIALS.
-    change: [P] int8, per-run change class (STATIC, CAR, BUSH, CANOPY).
+    change: [P] int8, per-run change class (STATIC, CAR, BUSH, CANOPY; a run's additions: TREE_NEW,
+      TRAFFIC, PEDESTRIAN, CLUTTER).
     """
 
     center: np.ndarray

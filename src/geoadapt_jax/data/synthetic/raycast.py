@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from geoadapt_jax.data.synthetic.primitives import KIND_QUADRIC, KIND_SLAB, REFLECTIVITY, Primitives, Terrain
+from geoadapt_jax.data.synthetic.revisits import SensorEffects
 from geoadapt_jax.data.synthetic.sensors import Sensor, get_sensor
 
 _BIG = 1e9  # "no hit" distance; finite so NaN/Inf checks stay quiet.
@@ -421,13 +422,15 @@ class ScanCaster:
     """Casts scans of one sensor in one (per-run) scene: host culling + the jitted caster.
 
     prims: the primitives of the run; valid: [P] bool, primitives present in this run;
-    terrain: the world's `Terrain`.
+    terrain: the run's `Terrain`; effects: the run's extra range noise and dropout
+    (`revisits.SensorEffects`; None or neutral: the sensor's own only).
     """
 
     def __init__(self, prims: Primitives, valid: np.ndarray, terrain: Terrain, sensor: Sensor | str,
-                 config: CastConfig = CastConfig()):
+                 config: CastConfig = CastConfig(), effects: SensorEffects | None = None):
         self.sensor = get_sensor(sensor)
         self.config = config
+        self.effects = effects if effects is not None and effects.changes_returns else None
         keep = np.flatnonzero(valid)
         self.ids = keep.astype(np.int32)
         self.prims = prims.take(keep)
@@ -493,13 +496,33 @@ class ScanCaster:
             scene, n = self.scene(origin)
             out = cast_scene(scene, pose[:3, :3].astype(np.float32), self.local_terrain(origin), key,
                              sensor=self.sensor, config=self.config)
-        return out, n
+        return out, n, key
 
     def fetch(self, handle) -> Scan:
-        out, n = handle
+        out, n, key = handle
         out = jax.device_get(out)
         ring = np.repeat(np.arange(self.sensor.beams, dtype=np.int32), self.sensor.azimuth_steps)
-        return Scan(out.xyz, out.intensity, out.valid, out.hit, ring, int(out.overflow.sum()), int(out.uncertain), n)
+        xyz, intensity, valid, hit = out.xyz, out.intensity, out.valid, out.hit
+        if self.effects is not None:
+            xyz, intensity, valid, hit = self._degrade(key, xyz, intensity, valid, hit)
+        return Scan(xyz, intensity, valid, hit, ring, int(out.overflow.sum()), int(out.uncertain), n)
+
+    def _degrade(self, key, xyz, intensity, valid, hit):
+        """The run's extra range noise (along each ray) and dropout, drawn from the scan's key.
+
+        Host-side so the jitted caster (and generator version 1's bytes) stay as they are; the
+        extra noise has variance (scale^2 - 1) x the sensor's, so the total is scale x its sd.
+        """
+        e = self.effects
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key), np.uint32).ravel().tolist() + [97])
+        r = np.linalg.norm(xyz, axis=1)
+        extra = self.sensor.range_noise * np.sqrt(max(e.range_noise_scale ** 2 - 1.0, 0.0))
+        r_new = r + extra * rng.standard_normal(len(r))
+        keep = valid & (r_new >= self.sensor.min_range) & (r_new <= self.sensor.max_range)
+        keep &= rng.random(len(r)) >= e.extra_dropout
+        scale = np.where(keep, r_new / np.where(r > 0, r, 1.0), 0.0).astype(np.float32)
+        return (xyz * scale[:, None], np.where(keep, intensity, 0.0).astype(intensity.dtype), keep,
+                np.where(keep, hit, HIT_NONE).astype(hit.dtype))
 
     def cast(self, pose: np.ndarray, key, *, brute: bool = False) -> Scan:
         return self.fetch(self.dispatch(pose, key, brute=brute))
@@ -519,9 +542,12 @@ def cast_scan(world, pose: np.ndarray, sensor: Sensor | str, *, key=None, run: i
               config: CastConfig = CastConfig(), brute: bool = False) -> Scan:
     """Casts one scan of `sensor` at `pose` ([4, 4] float64 T_world_sensor) in run `run` of `world`.
 
+    The run's scene and ground are the world's (`World.primitives_for_run`, `terrain_for_run`);
+    a run's extra range noise and dropout (`Run.sensor`) are the generator's, not applied here.
+
     `key` (consumed for noise and dropout) defaults to ``jax.random.key(0)``. For many scans build
     one `ScanCaster` (``world.caster(sensor, run)``) instead: this rebuilds the culling grid.
     """
     prims, valid = world.primitives_for_run(run)
-    caster = ScanCaster(prims, valid, world.terrain, sensor, config)
+    caster = ScanCaster(prims, valid, world.terrain_for_run(run), sensor, config)
     return caster.cast(pose, jax.random.key(0) if key is None else key, brute=brute)

@@ -4,7 +4,10 @@ Every run covers the same stretch of route, so every place is revisited in every
 drive it in reverse; each run keeps to its own side (the world's lane offset, mirrored when
 reversed) with a per-run wobble, and its own speed profile, so scans of two runs never sit at
 the same spots. Poses are T_world_sensor (x forward along the motion, z up, tilted with the
-terrain on slopes).
+terrain on slopes). With the world's "lateral" revisit change each run also keeps to its own
+line within the lane or track; with "sensor" its sensor sits a few centimetres higher or lower
+and a degree tilted against the platform, and the poses are those of the sensor as mounted, so
+ground truth stays exact (`revisits`).
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ import dataclasses
 
 import numpy as np
 
+from geoadapt_jax.data.synthetic import revisits
+from geoadapt_jax.data.synthetic.revisits import SensorEffects
 from geoadapt_jax.data.synthetic.sensors import Sensor, get_sensor
 
 _EPOCH = 1.6e9  # seconds; run r starts about r weeks after this
@@ -25,6 +30,8 @@ class Run:
     poses: [S, 4, 4] float64 T_world_sensor; timestamps: [S] float64 seconds;
     arc: [S] float64 metres along the route; reverse: driven against the route direction;
     offset: [S] float64 metres left of the route centreline.
+    sensor: the run's `revisits.SensorEffects` (mounting offsets, already in `poses`; extra
+      range noise and dropout, applied when its scans are cast).
     """
 
     poses: np.ndarray
@@ -32,6 +39,7 @@ class Run:
     arc: np.ndarray
     reverse: bool
     offset: np.ndarray
+    sensor: SensorEffects = SensorEffects()
 
 
 class Polyline:
@@ -84,7 +92,11 @@ def _orientation(world, xy: np.ndarray, heading: np.ndarray, rng, tilt_jitter: f
 
 
 def make_runs(world, runs: int, scans_per_run: int, seed: int, sensor: Sensor | str) -> list[Run]:
-    """`runs` traversals of `scans_per_run` scans each over the first `covered_length` m of the route."""
+    """`runs` traversals of `scans_per_run` scans each over the first `covered_length` m of the route.
+
+    The world's `changes` ("lateral", "sensor") shape the runs; each draws from its own stream of
+    `seed` and the run, so under "v1" the runs are generator version 1's.
+    """
     sensor = get_sensor(sensor)
     if runs < 1 or scans_per_run < 2:
         raise ValueError(f"need runs >= 1 and scans_per_run >= 2, got runs={runs}, scans_per_run={scans_per_run}")
@@ -110,18 +122,23 @@ def make_runs(world, runs: int, scans_per_run: int, seed: int, sensor: Sensor | 
         left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
         side = 1.0 if reverse else -1.0  # keep right of the direction of travel
         offset = side * world.lane_offset + rng.normal(0, 0.1) + 0.15 * _smooth_noise(rng, scans_per_run, 20.0)
+        offset = revisits.lateral_offset(world.changes, world.name, seed, r, side, offset, _smooth_noise)
         xy = xy + left * offset[:, None]
         heading = np.arctan2(tangent[:, 1], tangent[:, 0]) + (np.pi if reverse else 0.0)
         heading = heading + np.deg2rad(1.0) * _smooth_noise(rng, scans_per_run, 5.0)
         jitter = np.deg2rad(1.5 if len(world.terrain.amp) else 0.3)
         rot = _orientation(world, xy, heading, rng, jitter)
+        effects = revisits.sensor_effects(world.changes, seed, r)
+        if effects != SensorEffects():
+            rot = rot @ revisits.tilt_rotation(effects.tilt_deg)  # the sensor tilted on its mount
+        ground = world.terrain_for_run(r).height(xy)
         poses = np.tile(np.eye(4), (scans_per_run, 1, 1))
         poses[:, :3, :3] = rot
-        poses[:, :3, 3] = np.concatenate([xy, (world.height(xy) + sensor.mount_height)[:, None]], 1)
+        poses[:, :3, 3] = np.concatenate([xy, (ground + sensor.mount_height + effects.mount_offset)[:, None]], 1)
         speed = world.speed * rng.uniform(0.85, 1.15)
         travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
         t0 = _EPOCH + r * 7 * 86400.0 + rng.uniform(8, 16) * 3600.0
-        out.append(Run(poses, t0 + travelled / speed, s, reverse, offset))
+        out.append(Run(poses, t0 + travelled / speed, s, reverse, offset, effects))
     return out
 
 

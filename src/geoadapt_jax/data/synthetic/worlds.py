@@ -5,8 +5,10 @@ all drawn from one seed. Only the corridor the sensor can see from the route is 
 a several-km route stays cheap. Places differ from each other (block sizes, building heights,
 street furniture, tree density and species vary with position) so that place recognition is
 learnable; the two main worlds differ strongly in what they contain (boxes on flat ground vs
-trunks, canopies and bushes on rolling terrain). `World.primitives_for_run` applies the changes
-between runs (parked cars come and go, bushes and canopies grow or shrink).
+trunks, canopies and bushes on rolling terrain). `World.primitives_for_run` and
+`World.terrain_for_run` apply the changes between runs: version 1's small jitter (parked cars
+come and go, bushes and canopies grow or shrink), then the groups of `World.changes`
+(`revisits`: trees, seasons, vehicles, ground; the sensor and lateral groups act on the runs).
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
+from geoadapt_jax.data.synthetic import revisits
 from geoadapt_jax.data.synthetic.primitives import (
     BOX, BUSH, CANOPY, CAR, CYLINDER, ELLIPSOID, MATERIAL_IDS, PrimitiveBuilder, Primitives, Terrain,
     rot_y, rot_z,
 )
+from geoadapt_jax.data.synthetic.revisits import RevisitChanges, get_revisit_changes
 
 WORLDS = ("urban", "forest", "campus")
 DEFAULT_ROUTE_LENGTH = 3000.0  # metres
@@ -35,6 +39,7 @@ class World:
     terrain: the ground; route: [M, 2] float64 polyline, world metres.
     lane_offset: metres right of the route centreline that runs keep to (mirrored in reverse).
     spacing: mean metres between scans; speed: platform speed, m/s.
+    changes: the groups of changes between runs (`revisits.RevisitChanges`; "v1": none).
     """
 
     name: str
@@ -45,13 +50,18 @@ class World:
     lane_offset: float
     spacing: float
     speed: float
+    changes: RevisitChanges = revisits.PRESETS["realistic"]
 
     @property
     def route_length(self) -> float:
         return float(np.sum(np.linalg.norm(np.diff(self.route, axis=0), axis=1)))
 
     def primitives_for_run(self, run: int) -> tuple[Primitives, np.ndarray]:
-        """The scene of run `run`: (primitives with per-run jitter, [P] bool present in this run)."""
+        """The scene of run `run`: (primitives [P'], [P'] bool present in this run).
+
+        The first P are the base scene's, in its order, with the run's changes; the run's
+        additions (`revisits.scene_for_run`) follow, so P' = P under "v1".
+        """
         rng = np.random.default_rng([self.seed, 7919, run])
         p = self.primitives
         center, half = p.center.copy(), p.half.copy()
@@ -69,19 +79,31 @@ class World:
         half[bush] *= bush_scale[:, None]
         center[bush, 2] -= (1.0 - bush_scale) * p.half[bush, 2]  # keep the bush on the ground
         half[canopy] *= canopy_scale[:, None]
-        return p._replace(center=center, half=half), valid
+        return revisits.scene_for_run(self, run, p._replace(center=center, half=half), valid)
+
+    def terrain_for_run(self, run: int) -> Terrain:
+        """The ground of run `run` (the world's terrain unless the "ground" group changes it)."""
+        return revisits.terrain_for_run(self, run)
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         return self.terrain.height(xy)
 
 
-def make_world(name: str, seed: int = 0, *, route_length: float = DEFAULT_ROUTE_LENGTH) -> World:
-    """Generates world `name` ("urban", "forest", "campus") from `seed` with a route of `route_length` m."""
+def make_world(name: str, seed: int = 0, *, route_length: float = DEFAULT_ROUTE_LENGTH,
+               revisit_changes: str | RevisitChanges | None = None) -> World:
+    """Generates world `name` ("urban", "forest", "campus") from `seed` with a route of `route_length` m.
+
+    revisit_changes: what differs between its runs (`revisits.get_revisit_changes`: "realistic",
+    the default, "v1" for generator version 1's worlds, or groups such as "trees+sensor"). The
+    base scene does not depend on it.
+    """
+    changes = get_revisit_changes(revisit_changes)
     if name not in WORLDS:
         raise ValueError(f"unknown world {name!r}; expected one of {WORLDS}")
     if route_length < 50.0:
         raise ValueError(f"route_length must be at least 50 m, got {route_length}")
-    return {"urban": _urban, "forest": _forest, "campus": _campus}[name](int(seed), float(route_length))
+    world = {"urban": _urban, "forest": _forest, "campus": _campus}[name](int(seed), float(route_length))
+    return dataclasses.replace(world, changes=changes)
 
 
 # ----------------------------------------------------------------------------------------------

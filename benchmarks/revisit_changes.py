@@ -1,0 +1,106 @@
+"""ScanContext R@1 on the simulated forest target as the changes between runs are switched on.
+
+For each setting of `revisit_changes` ("v1": none; each group alone; "realistic": all) this
+generates the forest VLP-16 world (seed 0) into a temporary folder, loads it with
+`load_synthetic`, takes the evaluation protocol the pipeline's evaluate stage uses on the
+demo's config (inter-sequence over every ordered pair of runs, 3 m; `pipeline.eval_protocol`)
+and evaluates ScanContext on the raw clouds as that stage does (`eval.scancontext`, max range
+from the config). The "vehicles" group adds nothing to the forest (it changes the urban and
+campus worlds), so it is measured on the urban HDL-64E world only when asked (--urban).
+
+  .venv/bin/python benchmarks/revisit_changes.py                       # demo size, 4 x 500 scans
+  .venv/bin/python benchmarks/revisit_changes.py --scans-per-run 250 --settings v1,realistic
+  .venv/bin/python benchmarks/revisit_changes.py --out benchmarks/results/revisit_changes.md
+
+Prints a markdown table (and writes it with --out). Several minutes per setting at demo size on
+a 2-core CPU (generation is most of it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from experiments.synthetic_urban_to_forest import get_config  # noqa: E402
+from geoadapt_jax import eval as ev  # noqa: E402
+from geoadapt_jax.data import load_synthetic  # noqa: E402
+from geoadapt_jax.data.synthetic import REVISIT_GROUPS, generate_dataset  # noqa: E402
+from geoadapt_jax.pipeline import eval_protocol  # noqa: E402
+from geoadapt_jax.train.config import resolve  # noqa: E402
+
+SETTINGS = ("v1",) + tuple(g for g in REVISIT_GROUPS if g != "vehicles") + ("realistic",)
+
+
+def scancontext_recall(root: pathlib.Path, config) -> dict:
+    """ScanContext on a written dataset, as the evaluate stage computes it: {"R@1", "R@5", "R@1%", ...}."""
+    target = load_synthetic(root)
+    proto = eval_protocol(target, config)
+    sc = ev.scancontext
+    cfg = sc.ScanContextConfig(max_range=float(resolve(config, "eval")["scancontext_max_range"]))
+    desc = sc.describe_many([target.load(int(i))[:, :3] for i in proto.rows], cfg)
+
+    def rank(q_rows, db_rows, depth):
+        m = sc.retrieve(desc[q_rows], desc[db_rows], cfg, num_candidates=max(depth, cfg.num_candidates))
+        return np.asarray(m.idx)[:, :depth]
+
+    r = ev.evaluate_inter_sequence(desc.reshape(len(desc), -1), proto.positions, proto.run_ids, proto.query,
+                                   radius=proto.radius, rank_fn=rank)
+    pairs = [v["R@1"] for v in r["pairs"].values()]
+    return {"R@1": float(r["R@1"]), "R@5": float(r["R@5"]), "R@1%": float(r["R@1%"]),
+            "pair_min": float(np.min(pairs)), "pair_max": float(np.max(pairs)), "queries": int(proto.query.sum())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated revisit_changes settings")
+    ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--scans-per-run", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--urban", action="store_true", help="also the urban HDL-64E world (v1, vehicles, realistic)")
+    ap.add_argument("--keep", default=None, help="generate into this folder (kept) instead of a temporary one")
+    ap.add_argument("--out", default=None, help="write the markdown table here")
+    a = ap.parse_args(argv)
+    config = get_config()
+    cases = [("forest", "vlp16", s) for s in a.settings.split(",") if s]
+    if a.urban:
+        cases += [("urban", "hdl64", s) for s in ("v1", "vehicles", "realistic")]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="revisits_") as tmp:
+        base = pathlib.Path(a.keep or tmp)
+        for world, sensor, spec in cases:
+            t0 = time.perf_counter()
+            root = generate_dataset(world, sensor, a.runs, a.scans_per_run, a.seed, base / f"{world}_{spec}",
+                                    revisit_changes=spec, progress=False)
+            t1 = time.perf_counter()
+            r = scancontext_recall(root, config)
+            t2 = time.perf_counter()
+            rows.append((world, sensor, spec, r))
+            print(f"{world} {sensor} {spec:10s} R@1 {r['R@1']:6.2f}  R@5 {r['R@5']:6.2f}  R@1% {r['R@1%']:6.2f}  "
+                  f"pairs {r['pair_min']:.1f}-{r['pair_max']:.1f}  ({t1 - t0:.0f} s generate, {t2 - t1:.0f} s eval)",
+                  flush=True)
+    lines = [f"ScanContext, inter-sequence protocol at 3 m over the {a.runs * (a.runs - 1)} ordered run pairs, "
+             f"{a.runs} runs x {a.scans_per_run} scans, seed {a.seed}:", "",
+             "| world | sensor | revisit_changes | R@1 | R@5 | R@1% | R@1 range over pairs | queries |",
+             "|---|---|---|---:|---:|---:|---|---:|"]
+    for world, sensor, spec, r in rows:
+        lines.append(f"| {world} | {sensor} | {spec} | {r['R@1']:.2f} | {r['R@5']:.2f} | {r['R@1%']:.2f} | "
+                     f"{r['pair_min']:.1f}-{r['pair_max']:.1f} | {r['queries']} |")
+    table = "\n".join(lines)
+    print(table)
+    if a.out:
+        from geoadapt_jax import atomic
+
+        atomic.write_bytes(pathlib.Path(a.out), (table + "\n").encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
