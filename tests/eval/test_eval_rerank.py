@@ -95,7 +95,7 @@ def test_pair_scores_with_num_corr_equal_the_reference_composition():
     got = np.asarray(rerank.pair_sgv_scores(xq, fq, mq, xc, fc, mc, d_thr=1.0, num_iters=5, num_corr=k))
     want = []
     for i in range(p):
-        idx, valid, _ = gcc.match_features(fq[i], fc[i], mq[i], mc[i])
+        idx, valid, _ = gcc.match_features(fq[i], fc[i], mq[i], mc[i], normalize="channels")
         ra, rb, cm = gcc.select_correspondences(idx, valid, k)
         want.append(float(gcc.sgv_score(xq[i][np.asarray(ra)], xc[i][np.asarray(rb)], cm, 1.0, 5)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)

@@ -2,10 +2,12 @@
 
 Each query's top-k candidates (k = 20) are re-sorted by descending SGV score: correspondences
 from nearest-neighbour matching of local features (every real point of the query takes its
-nearest neighbour in the candidate's feature space, one direction), the consistency matrix M of
-those correspondences, its leading eigenvector v by power iteration, and the score
-``v^T M v / N_valid``. The descriptor distance is *not* fused into the score; candidates below
-rank k keep their places. Used for the ``source_only_sgv`` and ``geoadapt_sgv`` methods.
+nearest neighbour in the candidate's feature space, one direction; by default, as SpectralGV,
+after dividing each feature channel of each cloud by its L2 norm over the cloud's valid points),
+the consistency matrix M of those correspondences, its leading eigenvector v by power iteration
+(5 steps by default), and the score ``v^T M v / N_valid``. The descriptor distance is *not*
+fused into the score; candidates below rank k keep their places. Used for the
+``source_only_sgv`` and ``geoadapt_sgv`` methods.
 
 The numerics are ``gcc.match_features``, ``gcc.select_correspondences`` and ``gcc.sgv_score``;
 this module only gathers pairs on the host, scores them in fixed-size jitted chunks (the last
@@ -24,9 +26,15 @@ import numpy as np
 __all__ = ["RerankResult", "pair_sgv_scores", "sgv_rerank"]
 
 
-def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters, num_corr, block_size):
+def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters, num_corr, block_size, normalize):
     from geoadapt_jax import gcc
+    from geoadapt_jax.gcc.core import normalize_channels
 
+    if normalize == "channels":
+        # Per cloud, before any matching (what match_features(normalize="channels") does), so
+        # the fast route below matches the same normalised features.
+        feat_q = normalize_channels(feat_q, mask_q)
+        feat_c = normalize_channels(feat_c, mask_c)
     if num_corr is not None and block_size is None:
         # The GCC's fast dense route (only the first num_corr rows of the query are matched);
         # its score equals gcc.sgv_score on the same correspondences.
@@ -43,9 +51,18 @@ def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters,
     return gcc.sgv_score(xyz_q[rows_a], xyz_c[rows_b], corr_mask, d_thr, num_iters, block_size=block_size)
 
 
-@functools.partial(jax.jit, static_argnames=("d_thr", "num_iters", "num_corr", "block_size"))
+def _check_normalize(normalize):
+    from geoadapt_jax.gcc.core import FEATURE_NORMALIZATIONS
+
+    normalize = None if normalize in (None, "none") else normalize
+    if normalize not in FEATURE_NORMALIZATIONS:
+        raise ValueError(f"SGV re-ranking: normalize must be 'channels', 'none' or None, got {normalize!r}")
+    return normalize
+
+
+@functools.partial(jax.jit, static_argnames=("d_thr", "num_iters", "num_corr", "block_size", "normalize"))
 def pair_sgv_scores(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr: float = 0.4, num_iters: int = 5,
-                    num_corr: int | None = None, block_size: int | None = None):
+                    num_corr: int | None = None, block_size: int | None = None, normalize: str | None = "channels"):
     """SGV scores of P pairs.
 
     Args:
@@ -56,11 +73,15 @@ def pair_sgv_scores(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr: floa
       num_iters: power-iteration steps (SGV 5).
       num_corr: keep at most this many correspondences (None: all N rows of the query).
       block_size: matrix-free row blocks for large N (see gcc.sgv_score).
+      normalize: "channels" (SpectralGV: each channel of each cloud divided by its L2 norm over
+        the cloud's valid points before matching; ``gcc.core.normalize_channels``) or
+        "none" / None (features as given).
 
     Returns:
       [P] float32 scores, 0 for a pair without valid correspondences.
     """
-    fn = functools.partial(_one_pair, d_thr=d_thr, num_iters=num_iters, num_corr=num_corr, block_size=block_size)
+    fn = functools.partial(_one_pair, d_thr=d_thr, num_iters=num_iters, num_corr=num_corr, block_size=block_size,
+                           normalize=_check_normalize(normalize))
     return jax.vmap(fn)(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c)
 
 
@@ -75,8 +96,8 @@ class RerankResult:
 
 def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_mask, *, k: int = 20,
                d_thr: float = 0.4, num_iters: int = 5, num_corr: int | None = None,
-               block_size: int | None = None, pair_chunk: int = 64, score_fn=None,
-               progress: bool = False) -> RerankResult:
+               block_size: int | None = None, normalize: str | None = "channels", pair_chunk: int = 64,
+               score_fn=None, progress: bool = False) -> RerankResult:
     """Re-sort each query's top-k candidates by descending SGV score.
 
     Args:
@@ -85,7 +106,8 @@ def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_
       query_xyz: [Q, N, 3] float32, query_feat: [Q, N, C] float32, query_mask: [Q, N] bool.
       db_xyz: [B, N, 3] float32, db_feat: [B, N, C] float32, db_mask: [B, N] bool.
       k: how many leading candidates are re-sorted (clipped to K).
-      d_thr, num_iters, num_corr, block_size: as in ``pair_sgv_scores``.
+      d_thr, num_iters, num_corr, block_size, normalize: as in ``pair_sgv_scores`` (by default
+        SpectralGV's: 5 power iterations, channels normalised).
       pair_chunk: pairs per jitted call (memory O(pair_chunk x N^2) on the dense path).
       score_fn: replaces ``pair_sgv_scores`` (same positional arguments, returns [P]).
       progress: show a tqdm progress bar.
@@ -104,7 +126,7 @@ def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_
     ci = top[qi, slot]
     if score_fn is None:
         score_fn = functools.partial(pair_sgv_scores, d_thr=float(d_thr), num_iters=int(num_iters),
-                                     num_corr=num_corr, block_size=block_size)
+                                     num_corr=num_corr, block_size=block_size, normalize=_check_normalize(normalize))
     qx, qf, qm = np.asarray(query_xyz), np.asarray(query_feat), np.asarray(query_mask, bool)
     bx, bf, bm = np.asarray(db_xyz), np.asarray(db_feat), np.asarray(db_mask, bool)
     scores = np.full(top.shape, -np.inf, np.float32)

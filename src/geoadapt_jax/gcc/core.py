@@ -249,7 +249,38 @@ def _first_argmin(k):
     return jnp.min(hit, axis=-1).astype(jnp.int32), best
 
 
-def match_features(feat_a, feat_b, mask_a=None, mask_b=None, *, mutual=False, block_size=None):
+# torch.nn.functional.normalize's eps: x / max(||x||, eps), as SpectralGV applies it.
+_NORMALIZE_EPS = 1e-12
+FEATURE_NORMALIZATIONS = (None, "channels")
+
+
+def normalize_channels(feat, mask=None, eps=_NORMALIZE_EPS):
+    """Each feature channel divided by its L2 norm over the cloud's valid points (SpectralGV).
+
+    SpectralGV normalises local features shaped [batch, points, dim] along the points axis
+    before its nearest-neighbour search; for one cloud that is, for every channel c,
+    feat[:, c] / max(||feat[valid, c]||_2, eps). Padded points neither enter the norms nor keep
+    their values, so padding cannot change the result.
+
+    Args:
+      feat: [N, C] float local features of one cloud.
+      mask: [N] bool or None; True = real point.
+      eps: lower bound of each channel's norm (torch's 1e-12), so an all-zero channel stays 0.
+
+    Returns:
+      [N, C] same dtype; masked rows 0, each channel of unit L2 norm over the valid rows
+      (0 where the channel is 0 on every valid row).
+    """
+    feat = jnp.asarray(feat)
+    if feat.ndim != 2:
+        raise ValueError(f"normalize_channels: expected feat [N, C], got shape {feat.shape}")
+    mask = _as_mask(mask, feat.shape[0])
+    feat = jnp.where(mask[:, None], feat, 0.0)
+    norm = _safe_norm(feat, axis=0)  # [C]; zero gradient (not NaN) for an all-zero channel
+    return feat / jnp.maximum(norm, eps)[None, :]
+
+
+def match_features(feat_a, feat_b, mask_a=None, mask_b=None, *, mutual=False, block_size=None, normalize=None):
     """Nearest neighbour in b's feature space for every point of a (L2 distance).
 
     Args:
@@ -260,6 +291,10 @@ def match_features(feat_a, feat_b, mask_a=None, mask_b=None, *, mutual=False, bl
       mutual: also require a's point to be the nearest neighbour of its match (mutual NN).
       block_size: static int or None; if set and smaller than N, rows of a are processed in
         blocks so the [N, M] distance matrix is never held at once.
+      normalize: None (features as given) or "channels": before matching, each channel of
+        each cloud is divided by its L2 norm over that cloud's valid points
+        (`normalize_channels`; SpectralGV's `F.normalize(features, dim=1)` on
+        [batch, points, dim]). Distances are then those of the normalised features.
 
     Returns:
       idx: [N] int32 row of b matched to each row of a (0 where invalid).
@@ -273,9 +308,14 @@ def match_features(feat_a, feat_b, mask_a=None, mask_b=None, *, mutual=False, bl
             f"match_features: expected feat_a [N, C] and feat_b [M, C] with the same C, got "
             f"{feat_a.shape} and {feat_b.shape}"
         )
+    if normalize not in FEATURE_NORMALIZATIONS:
+        raise ValueError(f"match_features: normalize must be one of {FEATURE_NORMALIZATIONS}, got {normalize!r}")
     n, m = feat_a.shape[0], feat_b.shape[0]
     mask_a = _as_mask(mask_a, n)
     mask_b = _as_mask(mask_b, m)
+    if normalize == "channels":
+        feat_a = normalize_channels(feat_a, mask_a)
+        feat_b = normalize_channels(feat_b, mask_b)
     dtype = feat_a.dtype
     # Half of finfo.max: stands for "never matched" and leaves room for the |a|^2 added to it.
     big = 0.5 * jnp.finfo(dtype).max

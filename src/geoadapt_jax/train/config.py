@@ -75,9 +75,13 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # radius: a retrieval is correct within it (5 m ALITA, 3 m otherwise). t_pos / t_neg: the
     # thresholds of precision-recall, pseudo-label precision and the supervised bound's labels.
     # time_window: intra-sequence exclusion in seconds (None: the dataset's, else 30).
+    # SGV re-ranking as SpectralGV: top 20, 5 power iterations, each local-feature channel of
+    # each cloud L2-normalised over its points before matching (sgv_normalize "channels";
+    # "none" matches the features as given); d_thr and num_corr are the GCC's.
     "eval": dict(
         protocol="auto", radius=3.0, t_pos=3.0, t_neg=20.0, time_window=None,
-        sgv=True, sgv_top_k=20, scancontext=True, scancontext_max_range=80.0,
+        sgv=True, sgv_top_k=20, sgv_num_iters=5, sgv_normalize="channels", scancontext=True,
+        scancontext_max_range=80.0,
     ),
 }
 
