@@ -56,12 +56,12 @@ def test_write_report_files_and_numbers(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("| GeoAdapt + SGV |"))
     assert row == "| GeoAdapt + SGV | **58.68** | **81.09** | **93.02** |"
     assert "| ScanContext | 38.44 | 53.56 | 66.16 |" in text
-    assert "KITTI→Wild-Places (K) R@1%" in text and "Wild-Places inter-sequence, 3 m." in text
+    assert "| Method | R@1 | R@5 | R@1% |" in text and "Wild-Places inter-sequence, 3 m." in text
     assert "| 900 | 4000 | 30000 | 100 | 91.00% | - |" in text
     assert "| ✓ | ✓ | 47.95 | 75.23 | 93.02 |" in text
     names = sorted(p.name for p in out["plots"])
     assert names == ["ablation_sort_scale.png", "correspondences.png", "l2_distance_histograms.png",
-                     "precision_recall.png", "pseudo_label_distances.png"]
+                     "precision_recall.png", "pseudo_label_distances.png", "recall_vs_paper.png"]
     for p in out["plots"]:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
         assert f"(plots/{p.name})" in text
