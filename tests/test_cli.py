@@ -78,7 +78,7 @@ def test_adapt_without_poses_then_index(scene, bundle_dir, tmp_path, capsys):
                      "--poses", str(scene["poses_file"])]) == 0
     edges = tmp_path / "edges.g2o"
     assert cli.main(["index", "--checkpoint", str(work / "bundle"), "--data", str(scene["dir"]), "--out", str(edges),
-                     "--top-k", "4", "--beta-threshold", "0.0", "--save-index", str(tmp_path / "idx")]) == 0
+                     "--top-k", "4", "--beta-threshold", "0.0", "--no-guards", "--save-index", str(tmp_path / "idx")]) == 0
     out = capsys.readouterr().out
     lines = edges.read_text().splitlines()
     assert len(lines) == 1 and lines[0].startswith("EDGE_SE3:QUAT 8 ")

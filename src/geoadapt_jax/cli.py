@@ -288,32 +288,139 @@ def _adapt_in(run, args, b, view, config, k) -> int:
 
 
 # ----------------------------------------------------------------------------- index
+def _guards_from_args(args):
+    from geoadapt_jax.index import GuardConfig
+
+    if args.no_guards:
+        return GuardConfig.off()
+    base = GuardConfig()
+    wanted = {name: getattr(args, name) for name in ("min_fitness", "max_rmse", "min_inliers", "min_spread", "min_support",
+                                                     "support_window", "ratio") if getattr(args, name) is not _DEFAULT}
+    return dataclasses.replace(base, **wanted)
+
+
+def _guards_text(g) -> str:
+    on = [f"{n} {getattr(g, n)}" for n in ("min_inliers", "min_spread", "min_fitness", "max_rmse", "ratio") if getattr(g, n) is not None]
+    if g.consistency:
+        on.append(f"support >= {g.min_support} within {g.support_window} s ({g.support_t} m + {g.support_t_per_m} m/m, "
+                  f"{g.support_r_deg} deg)")
+    return ", ".join(on) if on else "none (beta alone)"
+
+
 def cmd_index(args) -> int:
     from tqdm.auto import tqdm
 
-    from geoadapt_jax.index import LoopClosureIndex, write_g2o
+    from geoadapt_jax.index import LoopClosureIndex, best_per_query, write_g2o
     from geoadapt_jax.registration import RegistrationConfig
 
     b = _bundle(args)
-    ds = _load_data(args, with_poses=False)
+    # The index is fed from the pose-free view: nothing it decides can read ground truth.
+    view = _load_data(args, with_poses=False).without_poses()
     if b.gcc_params is None:
         _say(f"{args.checkpoint}: the bundle has no GCC; the index verifies candidates with it (train one on a labelled source)")
         return 2
+    if args.pr_curve and not args.poses:
+        _say("--pr-curve needs ground truth to score the curve: pass --poses FILE")
+        return 2
+    guards = _guards_from_args(args)
     idx = LoopClosureIndex(b, time_window=args.time_window, top_k=args.top_k, beta_threshold=args.beta_threshold,
-                           features=args.features, registration=RegistrationConfig(), icp=args.icp)
-    for i in tqdm(range(len(ds)), desc="index", unit="scan"):
-        idx.add_and_query(ds.load(i), float(ds.timestamps[i]))
-    closures = idx.loop_closures()
+                           features=args.features, registration=RegistrationConfig(), icp=args.icp, guards=guards,
+                           measure_floor=args.measure_floor)
+    for i in tqdm(range(len(view)), desc="index", unit="scan"):
+        idx.add_and_query(view.load(i), float(view.timestamps[i]))
+    decisions = idx.decisions()
+    closures = best_per_query([d.closure for d in decisions if d.accepted])
     count = write_g2o(args.out, closures, sigma_t=args.sigma_t, sigma_r_deg=args.sigma_r)
     if args.save_index:
         idx.save(args.save_index)
-    _say(f"wrote {count} loop closures to {args.out} ({len(ds)} scans, {idx.bytes_per_scan:,} bytes a stored scan) "
-         f"[protocol: top-{args.top_k} by L2 excluding scans within {args.time_window} s, accepted at beta >= "
-         f"{args.beta_threshold}, {args.features} local features; no ground truth used]")
+    rejected = [d for d in decisions if not d.accepted]
+    if args.verbose:
+        for d in rejected:
+            c = d.closure
+            _say(f"rejected closure {c.query_id} -> {c.candidate_id} (beta {c.beta:.3f}): {d.reason}")
+    odo = idx.odometry
+    _say(f"wrote {count} loop closures to {args.out} ({len(view)} scans, {idx.bytes_per_scan:,} bytes a stored scan; "
+         f"{len(decisions)} candidates at beta >= {args.beta_threshold}, {len(rejected)} rejected by the guards"
+         + (f"; odometry chained {int(odo.ok.sum())} of {max(len(view) - 1, 0)} consecutive scans" if guards.consistency else "")
+         + f") [protocol: top-{args.top_k} by L2 excluding scans within {args.time_window} s, accepted at beta >= "
+         f"{args.beta_threshold} and guards: {_guards_text(guards)}; {args.features} local features"
+         f"{', ICP' if args.icp else ''}; no ground truth used]")
+    by_guard = {}
+    for d in rejected:
+        for g in d.failed:
+            by_guard[g] = by_guard.get(g, 0) + 1
+    if by_guard:
+        _say("rejections by guard (a candidate may fail several): " + ", ".join(f"{g} {n}" for g, n in sorted(by_guard.items())))
+    if args.poses:
+        _score_index(args, idx, view, closures, decisions)
     return 0
 
 
+def _score_index(args, idx, view, closures, decisions) -> None:
+    """Evaluation after every decision is made: the poses are read here and only here."""
+    from geoadapt_jax import atomic
+    from geoadapt_jax.closure_eval import closure_errors, plot_pr_curves, pr_curve, revisit_queries, score_closures
+    from geoadapt_jax.index import GUARD_NAMES, GuardConfig, best_per_query
+
+    ds = _load_data(args, with_poses=True)
+    if len(ds) != len(view) or not np.array_equal(ds.timestamps, view.timestamps):
+        raise ValueError(f"{args.poses}: the labelled folder does not match the scans indexed ({len(ds)} vs {len(view)})")
+    poses, ts = ds.poses, ds.timestamps
+    rev = revisit_queries(poses[:, :3, 3], ts, args.radius, args.time_window)
+    s = score_closures(closures, poses, ts, args.radius, args.time_window, revisits=rev)
+    gt = f"ground truth: {args.poses}"
+    _say(f"closures: {s['closures']}: {100 * s['precision']:.1f}% within {args.radius} m ({s['true']}), "
+         f"{100 * s['frac_between']:.1f}% {args.radius}-20 m ({s['between']}), {100 * s['frac_false']:.1f}% beyond 20 m "
+         f"({s['false']}) [protocol: best closure per scan, distance between the two scans' positions; {gt}]")
+    _say(f"recall: {s['recalled']} of {s['revisit_queries']} revisit queries ({100 * s['recall']:.1f}%) have a closure within "
+         f"{args.radius} m [protocol: a revisit query has a scan within {args.radius} m at least {args.time_window} s older]")
+    _say(f"true closures: translation error median {s['t_err_median']:.3f} m, p90 {s['t_err_p90']:.3f} m; rotation error "
+         f"median {s['r_err_median']:.2f} deg, p90 {s['r_err_p90']:.2f} deg; {100 * s['frac_accurate']:.1f}% within 0.3 m "
+         f"and 2 deg [protocol: against inv(P_query) P_candidate]")
+    # What each guard did: the candidates it rejected, by ground-truth distance.
+    per_guard = {}
+    dist, _, _ = closure_errors([d.closure for d in decisions], poses)
+    for g in GUARD_NAMES:
+        hit = np.array([g in d.failed for d in decisions], bool)
+        if hit.any():
+            per_guard[g] = {"rejected": int(hit.sum()), "true": int(np.sum(hit & (dist <= args.radius))),
+                            "false": int(np.sum(hit & (dist > 20.0)))}
+    if per_guard:
+        _say("guards rejected (true within 3 m / false beyond 20 m): " + ", ".join(
+            f"{g} {v['rejected']} ({v['true']}/{v['false']})" for g, v in per_guard.items()))
+    beta_only = score_closures(idx.loop_closures(guards=GuardConfig.off()), poses, ts, args.radius, args.time_window, revisits=rev)
+    _say(f"beta alone (no guards): {beta_only['closures']} closures, {beta_only['false']} beyond 20 m, recall "
+         f"{100 * beta_only['recall']:.1f}%")
+    report = {"scores": s, "beta_only": beta_only, "per_guard": per_guard, "scans": len(view)}
+    if args.pr_curve:
+        lo = idx.measure_floor
+        grid = np.unique(np.concatenate([np.linspace(lo, 1.0, 11)[:-1], [idx.beta_threshold, 0.97, 0.99, 0.995, 0.999]]))
+        grid = grid[(grid >= lo) & (grid < 1.0)]
+        curves = {
+            "beta + guards": pr_curve(lambda t: best_per_query([d.closure for d in idx.decisions(t) if d.accepted]), grid,
+                                      poses, ts, args.radius, args.time_window),
+            "beta alone": pr_curve(lambda t: best_per_query([d.closure for d in idx.decisions(t, GuardConfig.off())]), grid,
+                                   poses, ts, args.radius, args.time_window),
+        }
+        plot_pr_curves(curves, args.pr_curve, title=f"{os.path.basename(os.path.normpath(args.data))}: closures over the beta threshold")
+        report["pr_curve"] = curves
+        _say(f"wrote precision-recall curve {args.pr_curve} ({grid.size} thresholds from {lo:.2f}; beta + guards and beta alone)")
+    if args.eval_json:
+        atomic.write_json(args.eval_json, report, indent=1)
+
+
 # ----------------------------------------------------------------------------- parser
+_DEFAULT = object()  # "not given": the GuardConfig default stands
+
+
+def _opt_float(v: str):
+    return None if v.lower() in ("off", "none") else float(v)
+
+
+def _opt_int(v: str):
+    return None if v.lower() in ("off", "none") else int(v)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="geoadapt", description="GeoAdapt place recognition on your own LiDAR data.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -372,6 +479,26 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--sigma-t", type=float, default=0.2, help="metres, translation sigma of the g2o information")
     x.add_argument("--sigma-r", type=float, default=2.0, help="degrees, rotation sigma of the g2o information")
     x.add_argument("--save-index", default=None, help="also save the index to this folder")
+    x.add_argument("--measure-floor", type=float, default=None,
+                   help="candidates with beta at or above it get ICP and fitness (default: the beta threshold); lower it "
+                        "for a --pr-curve reaching lower thresholds (costs time, changes no decision)")
+    g = x.add_argument_group("guards (thresholds of index.GuardConfig; 'off' switches one off)")
+    g.add_argument("--no-guards", action="store_true", help="accept on beta alone")
+    g.add_argument("--min-fitness", type=_opt_float, default=_DEFAULT, help="ICP fitness, fraction of points aligned")
+    g.add_argument("--max-rmse", type=_opt_float, default=_DEFAULT, help="metres, ICP inlier RMSE")
+    g.add_argument("--min-inliers", type=_opt_int, default=_DEFAULT, help="GCC inlier correspondences of the transform")
+    g.add_argument("--min-spread", type=_opt_float, default=_DEFAULT, help="metres, the inliers' spread across the ground")
+    g.add_argument("--min-support", type=_opt_int, default=_DEFAULT,
+                   help="agreeing closures of neighbouring queries (0 or off: no consistency check)")
+    g.add_argument("--support-window", type=float, default=_DEFAULT, help="seconds, what a neighbouring query is")
+    g.add_argument("--ratio", type=_opt_float, default=_DEFAULT, help="second-candidate ratio on ICP fitness (default off)")
+    x.add_argument("--verbose", action="store_true", help="print every rejected closure with its reason")
+    x.add_argument("--poses", default=None,
+                   help="score the closures against these poses after they are decided (never read before): "
+                        "precision, recall, transform errors")
+    x.add_argument("--radius", type=float, default=3.0, help="metres, a true closure and the revisit radius (with --poses)")
+    x.add_argument("--pr-curve", default=None, help="PNG: precision-recall over the beta threshold (needs --poses)")
+    x.add_argument("--eval-json", default=None, help="also write the --poses numbers (and curve) to this JSON file")
     x.set_defaults(fn=cmd_index)
     return p
 

@@ -1,10 +1,36 @@
-"""A streaming loop-closure index: add scans as they arrive, query for revisits, verify with the GCC.
+"""A streaming loop-closure index: add scans as they arrive, query for revisits, verify with the GCC,
+and accept a closure only when it passes the guards a pose-graph back-end needs.
 
     scan [n, 3|4] --bundle's preprocessing--> xyz [N, 3] + mask --model--> g [D], l [N, C]
+    add: store the scan; with the consistency guard on, also register it to the previous
+         stored scan by ICP (the index's own odometry, T_prev_this)
     query: L2 on g over the stored scans (excluding those within `time_window` seconds)
-      -> top_k candidates -> one jitted, fixed-size call: GCC beta, SGV score and the relative
-         transform T_query_candidate (weighted Kabsch on the GCC's inliers) per candidate
-      -> accepted loop closure if beta >= beta_threshold
+      -> top_k candidates -> one jitted, fixed-size call: GCC beta, SGV score, the relative
+         transform T_query_candidate (weighted Kabsch on the GCC's inliers), the inlier count
+         and the inliers' horizontal spread per candidate
+      -> for candidates with beta >= the measuring floor: ICP refinement (``icp=True``) and
+         the alignment's fitness and inlier RMSE
+      -> every candidate is recorded; `decide` turns the records into loop closures
+
+A candidate becomes a loop closure when beta >= beta_threshold and it passes every guard of
+`GuardConfig` (each measured on the candidate, thresholds in the config, each switched off by
+None):
+
+  * ICP fitness >= min_fitness and inlier RMSE <= max_rmse (after refinement when icp=True;
+    of the GCC's own transform otherwise), at the distance icp_max_dist;
+  * at least min_inliers GCC correspondences support the transform, spread at least
+    min_spread metres across the ground (`registration.inlier_spread`);
+  * support: at least min_support closures of other queries within support_window seconds,
+    to candidates within 2 x support_window seconds of this one, agree with its transform
+    through the index's odometry (a true revisit is a run of consecutive closures with
+    consistent transforms; an isolated match is not trusted). A closure can be confirmed by
+    a later query, so `loop_closures()` may grow for scans already past;
+  * optionally (``ratio``) no candidate of another place (more than time_window seconds from
+    this candidate) aligns nearly as well: its fitness must stay below ratio x this one's.
+
+`decide` is a pure function of the records, the odometry and the configs: no pose, no ground
+truth, nothing else reaches a decision (evaluation against poses lives in `closure_eval`, which
+this module never imports). Re-deciding with other thresholds needs no new measurement.
 
 Shapes are fixed everywhere a compilation happens: raw scans of any size are padded to the
 preprocessing capacity on the host, the model always sees [1, N, 3], and the candidate list is
@@ -13,18 +39,20 @@ different sizes compiles each program once.
 
 Storage is host memory in growable arrays (capacity doubles when full, so appends are amortised
 O(1)). Per stored scan: D*4 (descriptor) + N*(3*4 + C*4 + 1) (xyz, local features, mask) + 8
-(timestamp) bytes; `LoopClosureIndex.bytes_per_scan` gives the number for an index (the demo
-model, N = 1024, C = 16, D = 256: 79,880 bytes, so about 80 MB per thousand scans).
+(timestamp) + 129 (odometry step, 4x4 float64, and its flag) bytes;
+`LoopClosureIndex.bytes_per_scan` gives the number for an index (the demo model, N = 1024,
+C = 16, D = 256: 80,009 bytes, so about 80 MB per thousand scans). The records add top_k
+small rows per query.
 
 Local features: "model" uses the bundle's local decoder (what the GCC was trained on);
 "fpfh" uses FPFH histograms computed on the host (`registration.fpfh_features`), which need no
-training and register well where the learned features are not yet good (e.g. a freshly
-initialised or source-only model on a very different sensor). The accept/reject decision is
-the GCC's beta and is only as good as the classifier: an untrained GCC gives beta near 0.5
-for every pair, so train it on a labelled source first (the main job does).
+training and register well where the learned features are not yet good. Beta is only as good
+as the classifier: an untrained GCC gives beta near 0.5 for every pair, so train it on a
+labelled source first (the main job does).
 
 `save(dir)` / `LoopClosureIndex.load(dir)` write and read the arrays (npz) plus a JSON that
-refers to the bundle (by path when it has one; an in-memory bundle is saved inside dir).
+refers to the bundle (by path when it has one; an in-memory bundle is saved inside dir) and
+holds every setting, the guards' thresholds included.
 """
 
 from __future__ import annotations
@@ -40,21 +68,110 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from geoadapt_jax import atomic
 from geoadapt_jax import gcc as gcc_lib
 from geoadapt_jax.checkpoints import Bundle, load_bundle, save_bundle
 from geoadapt_jax.data.preprocess import preprocess_scan
 from geoadapt_jax.models import embed
-from geoadapt_jax.registration import RegistrationConfig, correspondences, fit_transform, fpfh_features, refine_icp
+from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, correspondences, fit_transform,
+                                       fpfh_features, inlier_spread, refine_icp)
 
 __all__ = [
     "Candidate",
+    "Decision",
+    "GUARD_NAMES",
+    "GuardConfig",
     "LoopClosure",
     "LoopClosureIndex",
+    "Odometry",
+    "best_per_query",
+    "decide",
+    "measure_candidates",
+    "pair_reasons",
     "verify_candidates",
     "write_g2o",
 ]
 
-_FORMAT = "geoadapt_loop_closure_index/1"
+_FORMAT = "geoadapt_loop_closure_index/2"
+GUARD_NAMES = ("inliers", "spread", "fitness", "rmse", "ratio", "support")
+_READABLE = ("geoadapt_loop_closure_index/1", _FORMAT)
+
+
+@dataclasses.dataclass(frozen=True)
+class GuardConfig:
+    """Thresholds of the checks a candidate must pass, beyond beta >= beta_threshold, to be a
+    loop closure (see the module docstring). None switches a check off; `GuardConfig.off()`
+    switches all of them off (beta alone decides).
+
+    min_fitness: fraction in [0, 1] of the candidate's points within icp_max_dist of a query
+      point after alignment (ICP's fitness).
+    max_rmse: metres, root-mean-square distance of those points.
+    min_inliers: GCC correspondences with non-zero weight in the transform's final fit.
+    min_spread: metres, spread of those inliers across the ground (minor-axis std of x-y).
+    min_support: agreeing closures of other queries needed (0 or None: no consistency check).
+    support_window: seconds; supporting queries lie within this time of the query, their
+      candidates within twice this time of the candidate.
+    support_t: metres, translation residual allowed around the loop query -> candidate ->
+      neighbour candidate -> neighbour query, plus support_t_per_m per metre of odometry on it.
+    support_r_deg: degrees, rotation residual allowed around that loop.
+    support_planar: compare the loop's horizontal translation (x, y) and heading (yaw) only:
+      the height and tilt of scan-to-scan odometry drift fastest (on 2.5D clouds they are not
+      observed at all) and are left to the alignment guards. False: the full SE(3) residual.
+    ratio: None, or in (0, 1]: reject when a candidate of another place (more than time_window
+      from this candidate) has fitness > ratio x this candidate's.
+    odom_max_gap: seconds; consecutive scans further apart are not chained by odometry.
+    odom_min_fitness: an odometry step aligning fewer of the new scan's points is not chained.
+    odom_coarse_dist: metres, ICP distance of the first odometry round (the second uses
+      icp_max_dist).
+    """
+
+    min_fitness: float | None = 0.5
+    max_rmse: float | None = 0.45
+    min_inliers: int | None = 12
+    min_spread: float | None = 2.0
+    min_support: int | None = 1
+    support_window: float = 3.0
+    support_t: float = 1.0
+    support_t_per_m: float = 0.03
+    support_r_deg: float = 3.0
+    support_planar: bool = True
+    ratio: float | None = None
+    odom_max_gap: float = 2.0
+    odom_min_fitness: float = 0.3
+    odom_coarse_dist: float = 3.0
+
+    def __post_init__(self):
+        bad = []
+        if self.min_fitness is not None and not 0.0 <= self.min_fitness <= 1.0:
+            bad.append(f"min_fitness {self.min_fitness} (expected within [0, 1])")
+        if self.max_rmse is not None and not self.max_rmse > 0:
+            bad.append(f"max_rmse {self.max_rmse} (expected > 0 m)")
+        if self.min_inliers is not None and self.min_inliers < 0:
+            bad.append(f"min_inliers {self.min_inliers} (expected >= 0)")
+        if self.min_spread is not None and self.min_spread < 0:
+            bad.append(f"min_spread {self.min_spread} (expected >= 0 m)")
+        if self.min_support is not None and self.min_support < 0:
+            bad.append(f"min_support {self.min_support} (expected >= 0)")
+        if self.ratio is not None and not 0.0 < self.ratio <= 1.0:
+            bad.append(f"ratio {self.ratio} (expected within (0, 1])")
+        for name in ("support_window", "support_t", "support_r_deg", "odom_max_gap", "odom_coarse_dist"):
+            if not getattr(self, name) > 0:
+                bad.append(f"{name} {getattr(self, name)} (expected > 0)")
+        if self.support_t_per_m < 0 or not 0.0 <= self.odom_min_fitness <= 1.0:
+            bad.append(f"support_t_per_m {self.support_t_per_m} / odom_min_fitness {self.odom_min_fitness} "
+                       "(expected >= 0 / within [0, 1])")
+        if bad:
+            raise ValueError("GuardConfig: " + "; ".join(bad))
+
+    @classmethod
+    def off(cls) -> "GuardConfig":
+        """Every guard off: a candidate with beta >= beta_threshold is a closure."""
+        return cls(min_fitness=None, max_rmse=None, min_inliers=None, min_spread=None, min_support=None, ratio=None)
+
+    @property
+    def consistency(self) -> bool:
+        """Whether the support check (and so the index's odometry) is on."""
+        return bool(self.min_support)
 
 
 class Candidate(NamedTuple):
@@ -63,7 +180,11 @@ class Candidate(NamedTuple):
     id: stored scan id; timestamp: its time (s); l2: descriptor distance to the query;
     beta: GCC pair likelihood in (0, 1); sgv: spectral score e^T M e / K of the GCC's
     correspondences (SGV's score, with the GCC's d_thr); T_query_candidate: [4, 4] float64,
-    x_query = T @ x_candidate; num_inliers: correspondences with non-zero inlier weight.
+    x_query = T @ x_candidate (ICP-refined when the index refines and beta >= its measuring
+    floor); num_inliers: correspondences with non-zero inlier weight; inlier_spread: metres,
+    their spread across the ground; fitness, rmse: the alignment's ICP fitness and inlier RMSE
+    (metres), NaN when beta is below the measuring floor; reason: "" when the candidate passes
+    the per-pair guards at beta_threshold, else why not (support is decided later, by `decide`).
     """
 
     id: int
@@ -73,12 +194,19 @@ class Candidate(NamedTuple):
     sgv: float
     T_query_candidate: np.ndarray
     num_inliers: int
+    inlier_spread: float = float("nan")
+    fitness: float = float("nan")
+    rmse: float = float("nan")
+    reason: str = ""
 
 
 class LoopClosure(NamedTuple):
-    """An accepted constraint between scan `query_id` (newer) and `candidate_id` (older).
+    """A constraint between scan `query_id` (newer) and `candidate_id` (older): a record of one
+    verified candidate, and an accepted closure when `decide` keeps it.
 
     T_query_candidate: [4, 4] float64 relative pose (pose of the candidate in the query's frame).
+    beta, sgv, num_inliers, l2: as `Candidate`; inlier_spread, fitness, rmse: as `Candidate`;
+    support: agreeing closures of neighbouring queries (set by `decide`; 0 in raw records).
     """
 
     query_id: int
@@ -90,16 +218,71 @@ class LoopClosure(NamedTuple):
     sgv: float
     num_inliers: int
     l2: float
+    inlier_spread: float = float("nan")
+    fitness: float = float("nan")
+    rmse: float = float("nan")
+    support: int = 0
 
 
+class Decision(NamedTuple):
+    """`decide`'s verdict on one record with beta >= beta_threshold.
+
+    closure: the record (its `support` filled in); accepted: bool; reason: "" when accepted,
+    else every check it failed, "; "-separated (e.g. "icp fitness 0.31 < 0.5"); failed: the
+    names of those checks, from GUARD_NAMES.
+    """
+
+    closure: LoopClosure
+    accepted: bool
+    reason: str
+    failed: tuple = ()
+
+
+class Odometry(NamedTuple):
+    """The index's own odometry: consecutive stored scans registered by ICP (no poses read).
+
+    T_prev_this: [S, 4, 4] float64, pose of scan i in scan i-1's frame (row 0 unused).
+    ok: [S] bool, whether step i links scan i to scan i-1 (False for scan 0, time gaps, failed
+      registrations and scans stored without odometry).
+    """
+
+    T_prev_this: np.ndarray
+    ok: np.ndarray
+
+    def chain(self):
+        """Cumulative odometry -> (poses [S, 4, 4] in each chained segment's first frame,
+        segment id [S] int64, path length [S] metres from the segment start)."""
+        s = self.ok.shape[0]
+        poses = np.tile(np.eye(4), (s, 1, 1))
+        seg = np.zeros(s, np.int64)
+        path = np.zeros(s, np.float64)
+        for i in range(1, s):
+            if self.ok[i]:
+                poses[i] = poses[i - 1] @ self.T_prev_this[i]
+                seg[i] = seg[i - 1]
+                path[i] = path[i - 1] + float(np.linalg.norm(self.T_prev_this[i][:3, 3]))
+            else:
+                seg[i] = seg[i - 1] + 1
+        return poses, seg, path
+
+
+# ----------------------------------------------------------------------------- verification (jitted)
 def _verify_one(qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
     ca, cb, corr_mask, e, m = correspondences(qx, qf, qm, cx, cf, cm, gcc_cfg)
     profile = gcc_lib.inlier_profile(e, corr_mask, sort=gcc_cfg.sort, scale=gcc_cfg.scale)
     count = jnp.maximum(jnp.sum(corr_mask), 1).astype(jnp.float32)
     sgv = jnp.dot(e, m @ e) / count
     # x_query = T x_candidate: the candidate is cloud b of the registration.
-    t, _, n_in = fit_transform(ca, cb, corr_mask, e, reg_cfg)
-    return profile, sgv, t, n_in
+    t, w, n_in = fit_transform(ca, cb, corr_mask, e, reg_cfg)
+    return profile, sgv, t, n_in, inlier_spread(ca, w)
+
+
+def _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
+    one = functools.partial(_verify_one, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
+    profile, sgv, t, n_in, spread = jax.vmap(one)(c_xyz, c_feat, c_mask)
+    valid = None if c_valid is None else jnp.asarray(c_valid, bool)[None]
+    beta = jax.nn.sigmoid(gcc_lib.candidate_logits(gcc_params, profile[None], sgv[None], gcc_cfg, valid))[0]
+    return beta, sgv, t, n_in, spread
 
 
 @functools.partial(jax.jit, static_argnames=("gcc_cfg", "reg_cfg"))
@@ -118,15 +301,174 @@ def verify_candidates(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, 
       beta [K] float32, sgv [K] float32, T [K, 4, 4] float32 (x_query = T x_candidate),
       num_inliers [K] int32.
     """
-    one = functools.partial(_verify_one, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
-    profile, sgv, t, n_in = jax.vmap(one)(c_xyz, c_feat, c_mask)
-    valid = None if c_valid is None else jnp.asarray(c_valid, bool)[None]
-    beta = jax.nn.sigmoid(gcc_lib.candidate_logits(gcc_params, profile[None], sgv[None], gcc_cfg, valid))[0]
-    return beta, sgv, t, n_in
+    return _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg)[:4]
 
 
+@functools.partial(jax.jit, static_argnames=("gcc_cfg", "reg_cfg"))
+def measure_candidates(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid=None, *, gcc_cfg, reg_cfg):
+    """`verify_candidates` plus the inliers' spread: what the index measures per candidate.
+
+    Returns:
+      beta [K], sgv [K], T [K, 4, 4], num_inliers [K] int32, inlier_spread [K] float32 metres
+      (`registration.inlier_spread` of the query-side inlier points).
+    """
+    return _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg)
+
+
+# ----------------------------------------------------------------------------- decisions (pure, host)
+def _rot_deg(r):
+    """[..., 3, 3] rotations -> [...] angle in degrees."""
+    tr = np.trace(r, axis1=-2, axis2=-1)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def pair_reasons(c: LoopClosure, guards: GuardConfig) -> list[tuple[str, str]]:
+    """Per-pair guards failed by one record -> [(guard name, reason)] (empty: it passes them).
+    A guard whose measurement is missing (NaN) fails."""
+    out = []
+    if guards.min_inliers is not None and not c.num_inliers >= guards.min_inliers:
+        out.append(("inliers", f"inliers {c.num_inliers} < {guards.min_inliers}"))
+    if guards.min_spread is not None and not c.inlier_spread >= guards.min_spread:
+        out.append(("spread", f"inlier spread {c.inlier_spread:.2f} m < {guards.min_spread} m"))
+    if guards.min_fitness is not None and not c.fitness >= guards.min_fitness:
+        out.append(("fitness", "icp fitness not measured" if np.isnan(c.fitness)
+                    else f"icp fitness {c.fitness:.3f} < {guards.min_fitness}"))
+    if guards.max_rmse is not None and not c.rmse <= guards.max_rmse:
+        out.append(("rmse", "icp rmse not measured" if np.isnan(c.rmse) else f"icp rmse {c.rmse:.3f} m > {guards.max_rmse} m"))
+    return out
+
+
+def _ratio_reasons(recs: Sequence[LoopClosure], cand: np.ndarray, keep: np.ndarray, ratio: float,
+                   time_window: float) -> dict[int, str]:
+    """For the kept records: a candidate of the same query at another place (also at or above
+    beta_threshold, so that the measuring floor cannot change a decision) aligning nearly as well."""
+    out: dict[int, str] = {}
+    by_query: dict[int, list[int]] = {}
+    for i in np.flatnonzero(cand):
+        by_query.setdefault(recs[i].query_id, []).append(int(i))
+    for i in np.flatnonzero(keep):
+        a = recs[i]
+        rivals = [recs[j].fitness for j in by_query[a.query_id]
+                  if j != i and abs(recs[j].candidate_timestamp - a.candidate_timestamp) > time_window
+                  and np.isfinite(recs[j].fitness)]
+        if rivals and max(rivals) > ratio * a.fitness:
+            out[int(i)] = f"runner-up of another place fits {max(rivals):.3f} > {ratio} x {a.fitness:.3f}"
+    return out
+
+
+def _support(recs: Sequence[LoopClosure], keep: np.ndarray, odometry: Odometry, guards: GuardConfig):
+    """Agreeing neighbours of each kept record -> (support [R] int, detail [R] str)."""
+    n = len(recs)
+    support = np.zeros(n, np.int64)
+    detail = [""] * n
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return support, detail
+    poses, seg, path = odometry.chain()
+    q = np.array([recs[i].query_id for i in idx])
+    c = np.array([recs[i].candidate_id for i in idx])
+    tq = np.array([recs[i].query_timestamp for i in idx])
+    tc = np.array([recs[i].candidate_timestamp for i in idx])
+    t = np.stack([np.asarray(recs[i].T_query_candidate, np.float64) for i in idx])
+    order = np.argsort(tq, kind="stable")
+    lo = np.searchsorted(tq[order], tq - guards.support_window, side="left")
+    hi = np.searchsorted(tq[order], tq + guards.support_window, side="right")
+    a_list, b_list = [], []
+    for k in range(idx.size):
+        nb = order[lo[k]:hi[k]]
+        nb = nb[(q[nb] != q[k]) & (np.abs(tc[nb] - tc[k]) <= 2.0 * guards.support_window)]
+        a_list.append(np.full(nb.size, k))
+        b_list.append(nb)
+    a, b = np.concatenate(a_list), np.concatenate(b_list)
+    near = np.bincount(a, minlength=idx.size)
+    chained = (seg[q[a]] == seg[q[b]]) & (seg[c[a]] == seg[c[b]])
+    a, b = a[chained], b[chained]
+    linked = np.bincount(a, minlength=idx.size)
+    best = np.full((idx.size, 2), np.inf)
+    if a.size:
+        inv = np.linalg.inv
+        t_qq = inv(poses[q[a]]) @ poses[q[b]]
+        t_cc = inv(poses[c[a]]) @ poses[c[b]]
+        e = inv(t_qq @ t[b]) @ t[a] @ t_cc
+        if guards.support_planar:
+            err_t = np.linalg.norm(e[:, :2, 3], axis=1)
+            err_r = np.abs(np.degrees(np.arctan2(e[:, 1, 0], e[:, 0, 0])))
+        else:
+            err_t = np.linalg.norm(e[:, :3, 3], axis=1)
+            err_r = _rot_deg(e[:, :3, :3])
+        tol_t = guards.support_t + guards.support_t_per_m * (np.abs(path[q[b]] - path[q[a]]) + np.abs(path[c[b]] - path[c[a]]))
+        agree = (err_t <= tol_t) & (err_r <= guards.support_r_deg)
+        support_k = np.bincount(a[agree], minlength=idx.size)
+        # The closest neighbour of each record (smallest normalised residual), for the reason text.
+        score = err_t / tol_t + err_r / guards.support_r_deg
+        o = np.lexsort((score, a))
+        first = o[np.r_[True, a[o][1:] != a[o][:-1]]]
+        best[a[first]] = np.stack([err_t[first], err_r[first]], axis=1)
+    else:
+        support_k = np.zeros(idx.size, np.int64)
+    for k, i in enumerate(idx):
+        support[i] = support_k[k]
+        if support_k[k] < guards.min_support:
+            if near[k] == 0:
+                detail[i] = f"no neighbour closure within {guards.support_window} s"
+            elif linked[k] == 0:
+                detail[i] = f"{near[k]} neighbour closure(s), none linked by odometry"
+            else:
+                detail[i] = (f"{support_k[k]} of {linked[k]} neighbour closure(s) agree, {guards.min_support} needed "
+                             f"(closest {best[k, 0]:.2f} m / {best[k, 1]:.2f} deg)")
+    return support, detail
+
+
+def decide(records: Sequence[LoopClosure], beta_threshold: float, guards: GuardConfig, odometry: Odometry | None = None,
+           time_window: float = 30.0) -> list[Decision]:
+    """The loop closures among verified candidates: a pure function of what the index measured.
+
+    Args:
+      records: every verified candidate (`LoopClosure` rows as the index records them).
+      beta_threshold: a record below it is not a candidate closure and gets no Decision.
+      guards: GuardConfig. Support is counted among the records that pass beta and the
+        per-pair guards (fitness, RMSE, inliers, spread, ratio).
+      odometry: the index's Odometry, required when guards.min_support is set.
+      time_window: seconds, what "another place" means for the ratio test.
+
+    Returns:
+      one Decision per record with beta >= beta_threshold, in record order.
+    """
+    recs = list(records)
+    cand = np.array([r.beta >= beta_threshold for r in recs], bool)
+    failed = [pair_reasons(r, guards) if cand[i] else [] for i, r in enumerate(recs)]
+    keep = cand & np.array([not x for x in failed], bool)
+    if guards.ratio is not None:
+        for i, why in _ratio_reasons(recs, cand, keep, guards.ratio, time_window).items():
+            failed[i].append(("ratio", why))
+            keep[i] = False
+    support = np.zeros(len(recs), np.int64)
+    if guards.consistency:
+        if odometry is None:
+            raise ValueError("decide: the support guard needs the index's odometry (or GuardConfig.min_support=None)")
+        support, detail = _support(recs, keep, odometry, guards)
+        for i in np.flatnonzero(keep):
+            if detail[i]:
+                failed[i].append(("support", f"support: {detail[i]}"))
+    return [Decision(r._replace(support=int(support[i])), not failed[i], "; ".join(w for _, w in failed[i]),
+                     tuple(g for g, _ in failed[i]))
+            for i, r in enumerate(recs) if cand[i]]
+
+
+def best_per_query(closures: Sequence[LoopClosure]) -> list[LoopClosure]:
+    """The highest-beta closure of each query scan (ties: the first), sorted by query id."""
+    best: dict[int, LoopClosure] = {}
+    for c in closures:
+        if c.query_id not in best or c.beta > best[c.query_id].beta:
+            best[c.query_id] = c
+    return sorted(best.values(), key=lambda c: c.query_id)
+
+
+# ----------------------------------------------------------------------------- storage
 class _Store:
     """Growable host arrays (capacity doubles when full)."""
+
+    _FIELDS = ("desc", "xyz", "feat", "mask", "timestamps", "odom", "odom_ok")
 
     def __init__(self, n: int, c: int, d: int, capacity: int = 64):
         self.size = 0
@@ -136,6 +478,8 @@ class _Store:
         self.feat = np.zeros((cap, n, c), np.float32)
         self.mask = np.zeros((cap, n), bool)
         self.timestamps = np.zeros((cap,), np.float64)
+        self.odom = np.tile(np.eye(4), (cap, 1, 1))
+        self.odom_ok = np.zeros((cap,), bool)
 
     @property
     def capacity(self) -> int:
@@ -145,18 +489,20 @@ class _Store:
         cap = self.capacity
         while cap < need:
             cap *= 2
-        for name in ("desc", "xyz", "feat", "mask", "timestamps"):
+        for name in self._FIELDS:
             old = getattr(self, name)
             new = np.zeros((cap,) + old.shape[1:], old.dtype)
             new[: self.size] = old[: self.size]
             setattr(self, name, new)
 
-    def append(self, desc, xyz, feat, mask, timestamps) -> np.ndarray:
+    def append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None) -> np.ndarray:
         k = np.asarray(desc).shape[0]
         if self.size + k > self.capacity:
             self._grow(self.size + k)
         s = slice(self.size, self.size + k)
         self.desc[s], self.xyz[s], self.feat[s], self.mask[s], self.timestamps[s] = desc, xyz, feat, mask, timestamps
+        self.odom[s] = np.eye(4) if odom is None else odom
+        self.odom_ok[s] = False if odom_ok is None else odom_ok
         ids = np.arange(self.size, self.size + k)
         self.size += k
         return ids
@@ -174,8 +520,12 @@ def _as_bundle(model) -> Bundle:
     )
 
 
+_REC_FIELDS = ("inlier_spread", "fitness", "rmse")
+
+
 class LoopClosureIndex:
-    """Streaming place-recognition index with GCC verification (see the module docstring).
+    """Streaming place-recognition index with GCC verification and guarded closures (see the
+    module docstring).
 
     Args:
       model: a `checkpoints.Bundle`, or (params, model_cfg, preprocess_cfg, gcc_params, gcc_cfg).
@@ -183,13 +533,19 @@ class LoopClosureIndex:
       time_window: seconds; stored scans within this time of the query are never candidates
         (they are the same place because the robot has not moved far yet).
       top_k: candidates retrieved by L2 and verified per query (fixed: one compilation).
-      beta_threshold: a candidate with beta >= threshold is an accepted loop closure.
+      beta_threshold: a candidate needs beta >= threshold (and the guards) to be a closure.
       features: "model" (the bundle's local features) or "fpfh" (host FPFH, no training needed).
       fpfh_radius: metres (default 12 voxels of the preprocessing).
       gcc: optional (GCCConfig, params) replacing the bundle's classifier.
       registration: RegistrationConfig of the relative transforms.
-      icp: refine accepted transforms with open3d point-to-point ICP on the padded clouds.
-      icp_max_dist: metres (default 2 voxels, at least 0.5 m).
+      icp: refine the transforms of candidates at or above the measuring floor with open3d
+        point-to-point ICP on the padded clouds.
+      icp_max_dist: metres (default 2 voxels, at least 0.5 m): ICP's correspondence distance and
+        the inlier distance of the fitness and RMSE guards.
+      guards: GuardConfig (default: every guard on; `GuardConfig.off()`: beta alone).
+      measure_floor: candidates with beta at or above it get ICP and fitness/RMSE (default:
+        beta_threshold); a lower floor costs time and lets `decide` replay lower thresholds
+        (a precision-recall curve), never changes a decision at beta_threshold.
       seed: preprocessing of scan i uses fold_in(key(seed), i).
       initial_capacity: rows allocated before the first doubling.
     """
@@ -197,7 +553,8 @@ class LoopClosureIndex:
     def __init__(self, model, time_window: float = 30.0, top_k: int = 20, beta_threshold: float = 0.95, *,
                  features: str = "model", fpfh_radius: float | None = None, gcc=None,
                  registration: RegistrationConfig = RegistrationConfig(), icp: bool = False,
-                 icp_max_dist: float | None = None, seed: int = 0, initial_capacity: int = 64):
+                 icp_max_dist: float | None = None, guards: GuardConfig = GuardConfig(),
+                 measure_floor: float | None = None, seed: int = 0, initial_capacity: int = 64):
         self.bundle = _as_bundle(model)
         if gcc is not None:
             self.gcc_cfg, self.gcc_params = gcc
@@ -212,15 +569,19 @@ class LoopClosureIndex:
             raise ValueError(f"LoopClosureIndex: features must be 'model' or 'fpfh', got {features!r}")
         if top_k < 1 or time_window < 0:
             raise ValueError(f"LoopClosureIndex: need top_k >= 1 and time_window >= 0, got {top_k}, {time_window}")
+        if not isinstance(guards, GuardConfig):
+            raise TypeError(f"LoopClosureIndex: guards must be a GuardConfig, got {type(guards).__name__}")
         self.time_window, self.top_k, self.beta_threshold = float(time_window), int(top_k), float(beta_threshold)
         self.features, self.registration, self.icp, self.seed = features, registration, bool(icp), int(seed)
+        self.guards = guards
+        self.measure_floor = self.beta_threshold if measure_floor is None else min(float(measure_floor), self.beta_threshold)
         vox = self.bundle.preprocess_cfg.voxel_size or 0.25
         self.fpfh_radius = float(fpfh_radius) if fpfh_radius is not None else 12.0 * vox
         self.icp_max_dist = float(icp_max_dist) if icp_max_dist is not None else max(0.5, 2.0 * vox)
         mc = self.bundle.model_cfg
         c = mc.local_dim if features == "model" else 33
         self._store = _Store(mc.num_points, c, mc.global_dim, initial_capacity)
-        self._closures: list[LoopClosure] = []
+        self._records: list[LoopClosure] = []
         self._key = jax.random.key(self.seed)
 
     # ------------------------------------------------------------------ properties
@@ -230,7 +591,7 @@ class LoopClosureIndex:
     @property
     def bytes_per_scan(self) -> int:
         s = self._store
-        return int(s.desc[0].nbytes + s.xyz[0].nbytes + s.feat[0].nbytes + s.mask[0].nbytes + 8)
+        return int(sum(getattr(s, f)[0].nbytes for f in _Store._FIELDS))
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -239,6 +600,17 @@ class LoopClosureIndex:
     @property
     def descriptors(self) -> np.ndarray:
         return self._store.desc[: len(self)].copy()
+
+    @property
+    def odometry(self) -> Odometry:
+        """The index's odometry over the stored scans (copies)."""
+        n = len(self)
+        return Odometry(self._store.odom[:n].copy(), self._store.odom_ok[:n].copy())
+
+    @property
+    def records(self) -> list[LoopClosure]:
+        """Every candidate verified by `add_and_query`, in query order (what `decide` reads)."""
+        return list(self._records)
 
     # ------------------------------------------------------------------ encoding
     def encode(self, scan, scan_id: int):
@@ -256,14 +628,35 @@ class LoopClosureIndex:
             feat = fpfh_features(xyz, mask, self.fpfh_radius)
         return np.asarray(out["global"][0]), xyz, feat, mask
 
-    def _append(self, desc, xyz, feat, mask, timestamps) -> np.ndarray:
-        """Store already-encoded rows ([k, D], [k, N, 3], [k, N, C], [k, N], [k]); returns ids."""
-        return self._store.append(desc, xyz, feat, mask, np.asarray(timestamps, np.float64))
+    def _odometry_step(self, xyz, mask, timestamp) -> tuple[np.ndarray, bool]:
+        """ICP of a new scan onto the last stored one -> (T_prev_this [4, 4] float64, chained?).
+
+        Started from the previous step (constant velocity) when that one chained, else from the
+        identity; a coarse round at odom_coarse_dist, then one at icp_max_dist."""
+        s, g = self._store, self.guards
+        n = s.size
+        if n == 0 or not 0.0 < float(timestamp) - s.timestamps[n - 1] <= g.odom_max_gap:
+            return np.eye(4), False
+        prev_xyz, prev_mask = s.xyz[n - 1], s.mask[n - 1]
+        t0 = s.odom[n - 1] if s.odom_ok[n - 1] else np.eye(4)
+        t = refine_icp(t0, prev_xyz, prev_mask, xyz, mask, g.odom_coarse_dist)
+        t = refine_icp(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
+        fit, _ = alignment_quality(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
+        return t, bool(fit >= g.odom_min_fitness)
+
+    def _append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None) -> np.ndarray:
+        """Store already-encoded rows ([k, D], [k, N, 3], [k, N, C], [k, N], [k]; optional odometry
+        [k, 4, 4] and [k] bool, else unchained); returns ids."""
+        return self._store.append(desc, xyz, feat, mask, np.asarray(timestamps, np.float64), odom, odom_ok)
+
+    def _store_encoded(self, enc, timestamp: float) -> int:
+        desc, xyz, feat, mask = enc
+        odom, ok = self._odometry_step(xyz, mask, timestamp) if self.guards.consistency else (np.eye(4), False)
+        return int(self._append(desc[None], xyz[None], feat[None], mask[None], [float(timestamp)], odom[None], [ok])[0])
 
     def add(self, scan, timestamp: float) -> int:
         """Preprocess, embed and store one scan ([n, 3|4] float, sensor frame); returns its id."""
-        enc = self.encode(scan, len(self))
-        return int(self._append(*(x[None] for x in enc), [float(timestamp)])[0])
+        return self._store_encoded(self.encode(scan, len(self)), timestamp)
 
     # ------------------------------------------------------------------ querying
     def _retrieve(self, desc, timestamp, k):
@@ -290,17 +683,24 @@ class LoopClosureIndex:
             return []
         s = self._store
         rows = np.concatenate([ids, np.full(self.top_k - ids.size, ids[0])]) if ids.size < self.top_k else ids[: self.top_k]
-        beta, sgv, t, n_in = verify_candidates(
+        beta, sgv, t, n_in, spread = measure_candidates(
             self.gcc_params, xyz, feat, mask, s.xyz[rows], s.feat[rows], s.mask[rows],
             np.arange(rows.size) < ids.size, gcc_cfg=self.gcc_cfg, reg_cfg=self.registration,
         )
-        beta, sgv, t, n_in = (np.asarray(x) for x in (beta, sgv, t, n_in))
+        beta, sgv, t, n_in, spread = (np.asarray(x) for x in (beta, sgv, t, n_in, spread))
         out = []
         for j, cid in enumerate(ids):
             tj = t[j].astype(np.float64)
-            if self.icp and beta[j] >= self.beta_threshold:
-                tj = refine_icp(tj, xyz, mask, s.xyz[cid], s.mask[cid], self.icp_max_dist)
-            out.append(Candidate(int(cid), float(s.timestamps[cid]), float(l2[j]), float(beta[j]), float(sgv[j]), tj, int(n_in[j])))
+            fit = rmse = float("nan")
+            if beta[j] >= self.measure_floor:
+                if self.icp:
+                    tj = refine_icp(tj, xyz, mask, s.xyz[cid], s.mask[cid], self.icp_max_dist)
+                fit, rmse = alignment_quality(tj, xyz, mask, s.xyz[cid], s.mask[cid], self.icp_max_dist)
+            c = Candidate(int(cid), float(s.timestamps[cid]), float(l2[j]), float(beta[j]), float(sgv[j]), tj,
+                          int(n_in[j]), float(spread[j]), fit, rmse)
+            why = [w for _, w in pair_reasons(_record(-1, 0.0, c), self.guards)] if c.beta >= self.beta_threshold else [
+                f"beta {c.beta:.3f} < {self.beta_threshold}"]
+            out.append(c._replace(reason="; ".join(why)))
         out.sort(key=lambda c: (-c.beta, -c.sgv, c.l2))
         return out
 
@@ -322,46 +722,50 @@ class LoopClosureIndex:
     def add_and_query(self, scan, timestamp: float) -> tuple[int, list[Candidate]]:
         """The live loop: query the stored scans with this one, then store it (encoded once).
 
-        Returns (new id, candidates); candidates with beta >= beta_threshold are recorded as
-        loop closures (see `loop_closures`).
+        Returns (new id, candidates). Every candidate is recorded; `loop_closures()` decides
+        which are closures (a candidate passing the per-pair guards has reason "", and becomes
+        a closure once a neighbouring query supports it).
         """
         enc = self.encode(scan, len(self))
         cands = self._query_encoded(*enc, float(timestamp), self.top_k)
-        new_id = int(self._append(*(x[None] for x in enc), [float(timestamp)])[0])
-        for c in cands:
-            if c.beta >= self.beta_threshold:
-                self._closures.append(LoopClosure(new_id, c.id, float(timestamp), c.timestamp, c.T_query_candidate,
-                                                  c.beta, c.sgv, c.num_inliers, c.l2))
+        new_id = self._store_encoded(enc, float(timestamp))
+        self._records.extend(_record(new_id, float(timestamp), c) for c in cands)
         return new_id, cands
 
-    def loop_closures(self, min_beta: float | None = None, best_only: bool = True) -> list[LoopClosure]:
-        """Accepted constraints recorded by `add_and_query`.
+    def decisions(self, beta_threshold: float | None = None, guards: GuardConfig | None = None) -> list[Decision]:
+        """`decide` over this index's records and odometry (default: its own threshold and guards).
+
+        A beta_threshold below the measuring floor leaves fitness/RMSE unmeasured (NaN) for the
+        candidates below the floor, which then fail those guards."""
+        thr = self.beta_threshold if beta_threshold is None else float(beta_threshold)
+        return decide(self._records, thr, self.guards if guards is None else guards, self.odometry, self.time_window)
+
+    def loop_closures(self, min_beta: float | None = None, best_only: bool = True,
+                      guards: GuardConfig | None = None) -> list[LoopClosure]:
+        """Accepted loop closures so far (`decide` over the records).
 
         Args:
           min_beta: a stricter threshold than beta_threshold (None: beta_threshold).
           best_only: keep only the highest-beta closure of each query scan.
+          guards: other thresholds to decide with (default: the index's).
         """
         thr = self.beta_threshold if min_beta is None else max(float(min_beta), self.beta_threshold)
-        kept = [c for c in self._closures if c.beta >= thr]
-        if best_only:
-            best: dict[int, LoopClosure] = {}
-            for c in kept:
-                if c.query_id not in best or c.beta > best[c.query_id].beta:
-                    best[c.query_id] = c
-            kept = sorted(best.values(), key=lambda c: c.query_id)
-        return kept
+        kept = [d.closure for d in self.decisions(thr, guards) if d.accepted]
+        return best_per_query(kept) if best_only else kept
 
     # ------------------------------------------------------------------ persistence
     def _settings(self) -> dict:
         return {"time_window": self.time_window, "top_k": self.top_k, "beta_threshold": self.beta_threshold,
                 "features": self.features, "fpfh_radius": self.fpfh_radius, "registration": dataclasses.asdict(self.registration),
-                "icp": self.icp, "icp_max_dist": self.icp_max_dist, "seed": self.seed}
+                "icp": self.icp, "icp_max_dist": self.icp_max_dist, "guards": dataclasses.asdict(self.guards),
+                "measure_floor": self.measure_floor, "seed": self.seed}
 
     def save(self, directory) -> str:
         """Write the index to `directory` atomically (a sibling temp folder renamed into place).
 
-        Contents: arrays.npz (descriptors, clouds, features, masks, timestamps, closures),
-        index.json (settings, GCC, bundle reference); bundle/ when the bundle has no path.
+        Contents: arrays.npz (descriptors, clouds, features, masks, timestamps, odometry,
+        records), index.json (settings with the guards, GCC, bundle reference); bundle/ when the
+        bundle has no path.
         """
         directory = os.path.abspath(os.fspath(directory))
         parent = os.path.dirname(directory)
@@ -371,13 +775,15 @@ class LoopClosureIndex:
         os.makedirs(tmp)
         try:
             s, n = self._store, len(self)
-            cl = self._closures
-            np.savez(os.path.join(tmp, "arrays.npz"), desc=s.desc[:n], xyz=s.xyz[:n], feat=s.feat[:n], mask=s.mask[:n],
-                     timestamps=s.timestamps[:n],
-                     closure_ids=np.array([[c.query_id, c.candidate_id] for c in cl], np.int64).reshape(-1, 2),
-                     closure_times=np.array([[c.query_timestamp, c.candidate_timestamp] for c in cl], np.float64).reshape(-1, 2),
-                     closure_T=np.array([c.T_query_candidate for c in cl], np.float64).reshape(-1, 4, 4),
-                     closure_scores=np.array([[c.beta, c.sgv, c.num_inliers, c.l2] for c in cl], np.float64).reshape(-1, 4))
+            cl = self._records
+            with atomic.open_for_write(os.path.join(tmp, "arrays.npz")) as f:
+                np.savez(f, desc=s.desc[:n], xyz=s.xyz[:n], feat=s.feat[:n], mask=s.mask[:n],
+                         timestamps=s.timestamps[:n], odom=s.odom[:n], odom_ok=s.odom_ok[:n],
+                         closure_ids=np.array([[c.query_id, c.candidate_id] for c in cl], np.int64).reshape(-1, 2),
+                         closure_times=np.array([[c.query_timestamp, c.candidate_timestamp] for c in cl], np.float64).reshape(-1, 2),
+                         closure_T=np.array([c.T_query_candidate for c in cl], np.float64).reshape(-1, 4, 4),
+                         closure_scores=np.array([[c.beta, c.sgv, c.num_inliers, c.l2] for c in cl], np.float64).reshape(-1, 4),
+                         closure_quality=np.array([[getattr(c, f) for f in _REC_FIELDS] for c in cl], np.float64).reshape(-1, 3))
             bundle_ref = self.bundle.path
             if bundle_ref is None:
                 save_bundle(os.path.join(tmp, "bundle"), self.bundle.model_cfg, self.bundle.preprocess_cfg, self.bundle.params,
@@ -385,13 +791,12 @@ class LoopClosureIndex:
                 bundle_ref = "bundle"
             gcc_own = self.gcc_params is not self.bundle.gcc_params
             if gcc_own:
-                np.savez(os.path.join(tmp, "gcc_params.npz"),
-                         **{"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v)
-                            for path, v in jax.tree_util.tree_flatten_with_path(self.gcc_params)[0]})
+                with atomic.open_for_write(os.path.join(tmp, "gcc_params.npz")) as f:
+                    np.savez(f, **{"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v)
+                                   for path, v in jax.tree_util.tree_flatten_with_path(self.gcc_params)[0]})
             info = {"format": _FORMAT, "size": n, "bundle": bundle_ref, "settings": self._settings(),
                     "gcc": dataclasses.asdict(self.gcc_cfg) if gcc_own else None}
-            with open(os.path.join(tmp, "index.json"), "w", encoding="utf-8") as f:
-                json.dump(info, f, indent=2)
+            atomic.write_json(os.path.join(tmp, "index.json"), info, indent=2)
             old = None
             if os.path.exists(directory):
                 old = f"{directory}.old.{os.getpid()}"
@@ -406,20 +811,24 @@ class LoopClosureIndex:
 
     @classmethod
     def load(cls, directory, bundle: Bundle | None = None) -> "LoopClosureIndex":
-        """Read an index written by `save` (its bundle from the stored reference unless given)."""
+        """Read an index written by `save` (its bundle from the stored reference unless given).
+
+        An index of the first format (no guards, odometry or measurements) loads with the guards
+        off, as it was written."""
         directory = os.path.abspath(os.fspath(directory))
         path = os.path.join(directory, "index.json")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{directory}: no index.json; not a folder written by LoopClosureIndex.save")
         with open(path, encoding="utf-8") as f:
             info = json.load(f)
-        if info.get("format") != _FORMAT:
-            raise ValueError(f"{path}: format {info.get('format')!r}, expected {_FORMAT!r}")
+        if info.get("format") not in _READABLE:
+            raise ValueError(f"{path}: format {info.get('format')!r}, expected one of {list(_READABLE)}")
         if bundle is None:
             ref = info["bundle"]
             bundle = load_bundle(ref if os.path.isabs(ref) else os.path.join(directory, ref))
         st = dict(info["settings"])
         st["registration"] = RegistrationConfig(**st["registration"])
+        st["guards"] = GuardConfig(**st["guards"]) if "guards" in st else GuardConfig.off()
         gcc = None
         if info.get("gcc") is not None:
             g = dict(info["gcc"])
@@ -435,10 +844,20 @@ class LoopClosureIndex:
             if z["feat"].shape[2:] != idx._store.feat.shape[2:] or z["xyz"].shape[1:2] != idx._store.xyz.shape[1:2]:
                 raise ValueError(f"{directory}: stored arrays ({z['xyz'].shape}, {z['feat'].shape}) do not fit the bundle "
                                  f"(N={bundle.model_cfg.num_points}, features {idx.features})")
-            idx._append(z["desc"], z["xyz"], z["feat"], z["mask"], z["timestamps"])
-            for (q, c), (tq, tc), t, (b, sg, ni, l2) in zip(z["closure_ids"], z["closure_times"], z["closure_T"], z["closure_scores"]):
-                idx._closures.append(LoopClosure(int(q), int(c), float(tq), float(tc), t, float(b), float(sg), int(ni), float(l2)))
+            has_odom = "odom" in z.files
+            idx._append(z["desc"], z["xyz"], z["feat"], z["mask"], z["timestamps"],
+                        z["odom"] if has_odom else None, z["odom_ok"] if has_odom else None)
+            quality = z["closure_quality"] if "closure_quality" in z.files else np.full((len(z["closure_ids"]), 3), np.nan)
+            for (q, c), (tq, tc), t, (b, sg, ni, l2), qual in zip(z["closure_ids"], z["closure_times"], z["closure_T"],
+                                                                   z["closure_scores"], quality):
+                idx._records.append(LoopClosure(int(q), int(c), float(tq), float(tc), t, float(b), float(sg), int(ni), float(l2),
+                                                *(float(x) for x in qual)))
         return idx
+
+
+def _record(query_id: int, query_timestamp: float, c: Candidate) -> LoopClosure:
+    return LoopClosure(int(query_id), c.id, float(query_timestamp), c.timestamp, c.T_query_candidate, c.beta, c.sgv,
+                       c.num_inliers, c.l2, c.inlier_spread, c.fitness, c.rmse)
 
 
 def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma_r_deg: float = 2.0) -> int:
@@ -460,10 +879,5 @@ def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma
         q = Rotation.from_matrix(t[:3, :3]).as_quat()  # x, y, z, w
         vals = list(t[:3, 3]) + list(q) + list(upper)
         lines.append(f"EDGE_SE3:QUAT {int(c.query_id)} {int(c.candidate_id)} " + " ".join(f"{v:.9g}" for v in vals))
-    path = os.fspath(path)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write("".join(ln + "\n" for ln in lines))
-    os.replace(tmp, path)
+    atomic.write_text(os.fspath(path), "".join(ln + "\n" for ln in lines))
     return len(lines)

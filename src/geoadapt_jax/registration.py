@@ -34,10 +34,12 @@ from geoadapt_jax.gcc import GCCConfig, consistency_matrix, leading_eigenvector,
 
 __all__ = [
     "RegistrationConfig",
+    "alignment_quality",
     "correspondences",
     "estimate_relative_transform",
     "fit_transform",
     "fpfh_features",
+    "inlier_spread",
     "inlier_weights",
     "refine_icp",
     "weighted_kabsch",
@@ -158,6 +160,61 @@ def inlier_weights(e, corr_mask, inlier_threshold: float = 0.5, top_fraction: fl
         rank = jnp.argsort(jnp.argsort(-s, stable=True), stable=True)  # 0 = most confident
         keep = keep & (rank < limit)
     return jnp.where(keep, s, 0.0)
+
+
+def inlier_spread(points, weights):
+    """How widely the inliers of a fit spread across the ground: the standard deviation (metres)
+    of their horizontal positions along the minor axis of their x-y covariance (jittable).
+
+    A transform held by inliers in one small cluster, or along one line (a wall, a kerb), is
+    weakly determined across it: the spread is then near 0 even with many inliers.
+
+    Args:
+      points: [K, 3] float32 metres (e.g. the query-side correspondence points).
+      weights: [K] float32; rows with weight > 0 are the inliers (counted once each, unweighted).
+
+    Returns:
+      [] float32 metres, sqrt of the smaller eigenvalue of the inliers' 2x2 x-y covariance
+      (population covariance); 0 with fewer than 2 inliers.
+    """
+    keep = jnp.asarray(weights) > 0
+    n = jnp.sum(keep)
+    safe_n = jnp.maximum(n, 1).astype(jnp.float32)
+    xy = jnp.where(keep[:, None], jnp.asarray(points, jnp.float32)[:, :2], 0.0)
+    mean = jnp.sum(xy, axis=0) / safe_n
+    d = jnp.where(keep[:, None], xy - mean, 0.0)
+    cov = d.T @ d / safe_n  # [2, 2]
+    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
+    lam_min = 0.5 * (a + c) - jnp.sqrt(0.25 * (a - c) ** 2 + b * b)
+    return jnp.where(n >= 2, jnp.sqrt(jnp.maximum(lam_min, 0.0)), 0.0)
+
+
+def alignment_quality(t_ab, xyz_a, mask_a, xyz_b, mask_b, max_dist: float) -> tuple[float, float]:
+    """Host step: how well cloud b lies on cloud a under ``t_ab`` (ICP's fitness and inlier RMSE).
+
+    Args:
+      t_ab: [4, 4] transform (x_a = T x_b).
+      xyz_a, mask_a: [Na, 3] metres and [Na] bool (padded rows are dropped).
+      xyz_b, mask_b: [Nb, 3] and [Nb] bool.
+      max_dist: metres; a point of b whose nearest point of a is within this distance is an inlier.
+
+    Returns:
+      (fitness, rmse): the fraction of b's valid points that are inliers, in [0, 1], and the
+      root-mean-square distance (metres) of the inliers to their nearest point of a (NaN when
+      there is none); (0.0, nan) when either cloud is empty.
+    """
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(xyz_a, np.float64)[np.asarray(mask_a, bool)]
+    b = np.asarray(xyz_b, np.float64)[np.asarray(mask_b, bool)]
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return 0.0, float("nan")
+    t = np.asarray(t_ab, np.float64)
+    d, _ = cKDTree(a).query(b @ t[:3, :3].T + t[:3, 3], k=1, distance_upper_bound=float(max_dist))
+    hit = np.isfinite(d)
+    if not hit.any():
+        return 0.0, float("nan")
+    return float(hit.mean()), float(np.sqrt(np.mean(d[hit] ** 2)))
 
 
 def _apply(t, x):

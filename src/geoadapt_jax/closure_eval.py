@@ -1,0 +1,174 @@
+"""Loop closures scored against ground-truth poses: precision by distance band, recall over the
+revisit queries, transform errors of the true closures, and a precision-recall curve.
+
+    closures (query_id, candidate_id, T_query_candidate) + poses [S, 4, 4] T_world_sensor
+      -> distance |p_query - p_candidate|: within `radius` (true), radius..far, beyond `far`
+      -> revisit queries: scans with another scan within `radius` m at least `time_window` s
+         older; recall = revisit queries whose closure is true / revisit queries
+      -> error of a true closure against T_gt = inv(P_query) @ P_candidate: translation
+         |t - t_gt| (metres) and rotation angle of R^T R_gt (degrees)
+
+This is the only place poses meet closures. The index (`geoadapt_jax.index`) never imports it
+and never sees a pose; evaluation runs after the closures are decided.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["closure_errors", "plot_pr_curves", "pr_curve", "revisit_queries", "score_closures"]
+
+
+def revisit_queries(positions, timestamps, radius: float = 3.0, time_window: float = 30.0) -> np.ndarray:
+    """[S] bool: scan i has another scan j within `radius` metres with t_i - t_j >= time_window.
+
+    Args:
+      positions: [S, 3] float metres; timestamps: [S] float seconds.
+    """
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(positions, np.float64)
+    t = np.asarray(timestamps, np.float64)
+    out = np.zeros(pos.shape[0], bool)
+    for i, nb in enumerate(cKDTree(pos).query_ball_point(pos, r=float(radius))):
+        nb = np.asarray(nb, np.int64)
+        out[i] = bool(np.any(t[i] - t[nb] >= time_window))
+    return out
+
+
+def _rot_deg(r):
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def closure_errors(closures: Sequence, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ground-truth distance and transform errors of closures.
+
+    Args:
+      closures: rows with query_id, candidate_id and T_query_candidate [4, 4] (x_q = T x_c).
+      poses: [S, 4, 4] float T_world_sensor.
+
+    Returns:
+      dist [C] metres between the two scans, t_err [C] metres, r_err [C] degrees.
+    """
+    p = np.asarray(poses, np.float64)
+    if not closures:
+        z = np.zeros(0)
+        return z, z, z
+    q = np.array([c.query_id for c in closures], np.int64)
+    k = np.array([c.candidate_id for c in closures], np.int64)
+    t = np.stack([np.asarray(c.T_query_candidate, np.float64) for c in closures])
+    gt = np.linalg.inv(p[q]) @ p[k]
+    dist = np.linalg.norm(p[q, :3, 3] - p[k, :3, 3], axis=1)
+    t_err = np.linalg.norm(t[:, :3, 3] - gt[:, :3, 3], axis=1)
+    r_err = _rot_deg(np.swapaxes(t[:, :3, :3], 1, 2) @ gt[:, :3, :3])
+    return dist, t_err, r_err
+
+
+def _frac(n, d):
+    return float(n) / d if d else float("nan")
+
+
+def score_closures(closures: Sequence, poses, timestamps, radius: float = 3.0, time_window: float = 30.0,
+                   far: float = 20.0, t_tol: float = 0.3, r_tol_deg: float = 2.0, revisits: np.ndarray | None = None) -> dict:
+    """Precision, recall and transform errors of loop closures (at most one per query scan).
+
+    Args:
+      closures: rows with query_id, candidate_id, T_query_candidate (e.g. index.LoopClosure).
+      poses: [S, 4, 4] T_world_sensor; timestamps: [S] seconds (both indexed by scan id).
+      radius: metres, a closure this close is true, and the revisit radius; far: metres, a
+        closure beyond it is false; time_window: seconds of the revisit definition.
+      t_tol, r_tol_deg: what an accurate true closure is (metres, degrees; both must hold).
+      revisits: optional precomputed `revisit_queries` mask [S].
+
+    Returns:
+      dict: closures, true (within radius), between (radius..far), false (beyond far) and the
+      fractions precision / frac_between / frac_false; revisit_queries, recalled, recall;
+      t_err_median, t_err_p90 (m), r_err_median, r_err_p90 (deg), accurate (count within
+      t_tol and r_tol_deg) and frac_accurate, all over the true closures.
+    """
+    p = np.asarray(poses, np.float64)
+    rev = revisit_queries(p[:, :3, 3], timestamps, radius, time_window) if revisits is None else np.asarray(revisits, bool)
+    qids = [int(c.query_id) for c in closures]
+    if len(set(qids)) != len(qids):
+        raise ValueError("score_closures: more than one closure per query scan; pass index.best_per_query(closures)")
+    dist, t_err, r_err = closure_errors(closures, p)
+    true = dist <= radius
+    false = dist > far
+    n = len(closures)
+    recalled = int(np.sum(rev[np.asarray(qids, np.int64)[true]])) if n else 0
+    te, re = t_err[true], r_err[true]
+    acc = int(np.sum((te <= t_tol) & (re <= r_tol_deg)))
+
+    def pct(x, q):
+        return float(np.percentile(x, q)) if x.size else float("nan")
+
+    return {
+        "closures": n, "true": int(true.sum()), "between": int(n - true.sum() - false.sum()), "false": int(false.sum()),
+        "precision": _frac(true.sum(), n), "frac_between": _frac(n - true.sum() - false.sum(), n),
+        "frac_false": _frac(false.sum(), n),
+        "revisit_queries": int(rev.sum()), "recalled": recalled, "recall": _frac(recalled, rev.sum()),
+        "t_err_median": pct(te, 50), "t_err_p90": pct(te, 90), "r_err_median": pct(re, 50), "r_err_p90": pct(re, 90),
+        "accurate": acc, "frac_accurate": _frac(acc, true.sum()),
+        "protocol": {"radius": radius, "far": far, "time_window": time_window, "t_tol": t_tol, "r_tol_deg": r_tol_deg},
+    }
+
+
+def pr_curve(closures_at: Callable[[float], Sequence], thresholds, poses, timestamps, radius: float = 3.0,
+             time_window: float = 30.0, far: float = 20.0) -> list[dict]:
+    """Precision and recall as the acceptance threshold moves.
+
+    Args:
+      closures_at: threshold -> the closures accepted at it (one per query scan).
+      thresholds: the thresholds to evaluate.
+      poses, timestamps, radius, time_window, far: as `score_closures`.
+
+    Returns:
+      one dict per threshold: threshold, closures, precision (true / accepted), recall,
+      frac_false (beyond far / accepted).
+    """
+    p = np.asarray(poses, np.float64)
+    rev = revisit_queries(p[:, :3, 3], timestamps, radius, time_window)
+    out = []
+    for thr in thresholds:
+        s = score_closures(closures_at(float(thr)), p, timestamps, radius, time_window, far, revisits=rev)
+        out.append({"threshold": float(thr), "closures": s["closures"], "precision": s["precision"], "recall": s["recall"],
+                    "frac_false": s["frac_false"], "false": s["false"]})
+    return out
+
+
+def plot_pr_curves(curves: dict[str, list[dict]], path, title: str = "") -> str:
+    """Write precision-recall curves (one line per name, points labelled by threshold) as a PNG,
+    atomically; returns the path."""
+    import io as _io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geoadapt_jax import atomic
+
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
+    for name, rows in curves.items():
+        r = np.array([x["recall"] for x in rows], float)
+        pr = np.array([x["precision"] for x in rows], float)
+        ok = np.isfinite(r) & np.isfinite(pr)
+        ax.plot(100 * r[ok], 100 * pr[ok], marker="o", ms=3, label=name)
+        for x, y, row in zip(100 * r[ok], 100 * pr[ok], [rows[i] for i in np.flatnonzero(ok)]):
+            if row is rows[0] or row is rows[-1]:
+                ax.annotate(f"{row['threshold']:.3g}", (x, y), fontsize=7, textcoords="offset points", xytext=(3, 3))
+    ax.set_xlabel("recall of revisit queries (%)")
+    ax.set_ylabel("precision: closures within 3 m (%)")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    ax.set_title(title or "loop closures over the beta threshold", fontsize=9)
+    fig.tight_layout()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic.write_bytes(path, buf.getvalue())
+    return str(path)
