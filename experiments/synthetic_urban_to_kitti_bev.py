@@ -4,7 +4,8 @@ The source, model and every training setting are the embedded default's
 (experiments/synthetic_urban_to_forest.py); the target is one real KITTI sequence read from
 BEVPlace's published occupancy images (dataset kind ``kitti_bev``: ROOT/imgs/%06d.png and
 ROOT/pose.txt, lifted to 2.5D clouds by ``io.read_bev_png``), evaluated with the intra-sequence
-protocol (3 m, 30 s). Argument: the sequence, ``05`` (default) or ``02``.
+protocol (3 m, 30 s). Argument: the sequence, ``05`` (default) or ``02``; ``smoke`` is the
+default's minutes-long smoke run against every 10th image of 05 (used by the test suite).
 
   python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:05 --workdir=workdir/kitti_bev_05
   python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:02 --workdir=workdir/kitti_bev_02
@@ -25,13 +26,15 @@ SEQUENCES = ("05", "02")
 
 
 def get_config(arg: str | None = None):
-    seq = arg or "05"
-    if seq not in SEQUENCES:
-        raise ValueError(f"synthetic_urban_to_kitti_bev: argument must be one of {SEQUENCES}, got {arg!r}")
-    c = synthetic_urban_to_forest.get_config()
-    c.experiment = f"synthetic_urban_to_kitti_bev_{seq}"
+    if arg not in (None, "smoke") + SEQUENCES:
+        raise ValueError(f"synthetic_urban_to_kitti_bev: argument must be one of {SEQUENCES} or 'smoke', got {arg!r}")
+    smoke = arg == "smoke"
+    seq = "05" if smoke or arg is None else arg
+    c = synthetic_urban_to_forest.get_config("smoke" if smoke else None)
+    c.experiment = f"synthetic_urban_to_kitti_bev_{arg or seq}"
     real = os.environ.get("GEOADAPT_REAL_DATA", "../shared/data/real")
-    c.target = dataset("kitti_bev", f"{real}/kitti_bev/{seq}", f"KITTI {seq} (BEV images)")
+    c.target = dataset("kitti_bev", f"{real}/kitti_bev/{seq}", f"KITTI {seq} (BEV images)",
+                       **(dict(stride=10) if smoke else {}))
     # The images are already on a 0.4 m grid (about 5,000 lifted points, +-30 m); the model sees
     # as many points as it does on the simulated target.
     c.preprocess.target = dict(preset="kitti_bev", num_points=int(c.model.num_points))

@@ -189,3 +189,14 @@ def test_a_bev_sequence_folder_opens_as_a_folder_without_its_poses_unless_asked(
     with_poses = data.load_folder(BEV / "05", poses=BEV / "05" / "pose.txt")
     np.testing.assert_allclose(with_poses.poses, io.read_bev_poses(BEV / "05" / "pose.txt"))
     assert data.load_kitti_bev(BEV / "05", poses=False).poses is None
+
+
+@needs_bev
+def test_load_kitti_bev_stride_keeps_frames_poses_and_times():
+    full = data.load_kitti_bev(BEV / "05")
+    sub = data.load_kitti_bev(BEV / "05", stride=10)
+    assert len(sub) == 277 and sub.paths == full.paths[::10]
+    np.testing.assert_array_equal(sub.poses, full.poses[::10])
+    np.testing.assert_allclose(sub.timestamps, full.timestamps[::10])
+    with pytest.raises(ValueError, match="stride"):
+        data.load_kitti_bev(BEV / "05", stride=0)

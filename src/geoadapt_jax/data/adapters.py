@@ -246,7 +246,7 @@ KITTI_BEV_SOURCE = ("BEVPlace's published KITTI odometry BEV images (one folder 
                     "KITTI/05/imgs and KITTI/05/pose.txt)")
 
 
-def load_kitti_bev(root, name: str | None = None, poses=True) -> ScanDataset:
+def load_kitti_bev(root, name: str | None = None, poses=True, stride: int = 1) -> ScanDataset:
     """One KITTI sequence as BEV occupancy images (BEVPlace's format): a one-run dataset.
 
     Each image is read by ``io.read_bev_png`` as a 2.5D cloud in the velodyne frame; poses are
@@ -255,6 +255,7 @@ def load_kitti_bev(root, name: str | None = None, poses=True) -> ScanDataset:
     images carry no clock). Splits: {"train": all}; evaluated with the intra-sequence protocol
     (3 m, 30 s). ``name`` defaults to "kitti_bev_<folder name>". ``poses``: True reads ROOT/pose.txt
     when present, False reads none (an unlabelled run), or the path of another pose file.
+    ``stride``: keep every stride-th image (by file order; frame numbers, poses and times kept).
     """
     root = Path(root)
     img_dir, pose_file = root / "imgs", root / "pose.txt"
@@ -266,7 +267,9 @@ def load_kitti_bev(root, name: str | None = None, poses=True) -> ScanDataset:
     except ValueError:
         raise _missing("KITTI BEV", img_dir, "image names must be frame numbers (%06d.png)", KITTI_BEV_LAYOUT,
                        KITTI_BEV_SOURCE) from None
-    order = np.argsort(frames)
+    if int(stride) < 1:
+        raise ValueError(f"load_kitti_bev: stride must be a positive integer, got {stride!r}")
+    order = np.argsort(frames)[:: int(stride)]
     scans, frames = [scans[i] for i in order], frames[order]
     io = _io()
     if poses is not True and poses is not False:
