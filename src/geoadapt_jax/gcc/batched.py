@@ -211,6 +211,38 @@ def _first_argmin_rows(s, axis=0):
     return jnp.squeeze(idx, axis)
 
 
+# Rows of the product per block in `_first_argmin_blocked`: the first log2(block) rounds of the
+# reduction carry no index (measured best at 4 for N = 256 and 1024, see the benchmarks).
+_ARGMIN_BLOCK = 4
+
+
+def _first_argmin_blocked(s, axis=0, block=None):
+    """First-index argmin along `axis` of s (as `jnp.argmin(s, axis)`) -> int32, that axis dropped.
+
+    The same answer as `_first_argmin_rows`, with less index work: the rows are cut into blocks
+    of `block` consecutive rows, a plain min gives each block's minimum (no index, so XLA on
+    CPU vectorises it over the trailing axes), the tournament finds the first block holding
+    the overall minimum, and only that block's `block` values are gathered back and searched
+    for their first minimum. The first block whose minimum equals the overall minimum holds the
+    first index of it, so ties go to the lowest index exactly as in a plain argmin.
+    """
+    block = _ARGMIN_BLOCK if block is None else int(block)
+    axis = axis % s.ndim
+    m = s.shape[axis]
+    if block <= 1 or m <= block:
+        return _first_argmin_rows(s, axis)
+    nblk = -(-m // block)
+    if nblk * block != m:  # pad with rows that lose every comparison they tie
+        shape = list(s.shape)
+        shape[axis] = nblk * block - m
+        s = jnp.concatenate([s, jnp.full(shape, jnp.finfo(s.dtype).max, s.dtype)], axis=axis)
+    sb = s.reshape(s.shape[:axis] + (nblk, block) + s.shape[axis + 1:])
+    first = _first_argmin_rows(jnp.min(sb, axis=axis + 1), axis)  # [..., trailing] block ids
+    vals = jnp.take_along_axis(sb, jnp.expand_dims(first, (axis, axis + 1)), axis=axis)
+    within = _first_argmin_rows(jnp.squeeze(vals, axis), axis)
+    return first * block + within
+
+
 def _match_lhs(fb, mb):
     """b's side of the matching product: [..., M, C] features, [..., M] mask -> [..., M, C+1].
 
@@ -234,7 +266,7 @@ def _nearest_in_b(fa_rows, fb, mb):
     `core.match_features`, computed as one [M, C+1] x [C+1, R] product (`_match_lhs`); it comes
     out b-major, so the argmin runs over whole rows.
     """
-    return _first_argmin_rows(_match_lhs(fb, mb) @ _match_rhs(fa_rows).T)
+    return _first_argmin_blocked(_match_lhs(fb, mb) @ _match_rhs(fa_rows).T)
 
 
 def _fast_pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool = False,
@@ -322,8 +354,10 @@ def _shares_anchor_rows(config: GCCConfig) -> bool:
 
 
 # Bytes of one matching product [candidates, Nb, K] in `_anchor_profiles` (per loop step): larger
-# products leave the cache before the argmin tournament reads them (slower from N = 512 up).
-_MATCH_BYTES = 4 << 20
+# products leave the per-core L2 cache (2 MiB here) before the argmin reads them back. 1 MiB
+# (with `_first_argmin_blocked`) measured 1.3-1.4x faster per call than 4 MiB at N = 256 and at
+# 1024 points per cloud; 256 KiB and 1.5 MiB within the noise of 1 MiB.
+_MATCH_BYTES = 1 << 20
 
 
 def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, with_score: bool,
@@ -354,7 +388,7 @@ def _anchor_profiles(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCCo
         lhs = _match_lhs(fb, mbc)
         c = lhs.shape[0]
         prod = (lhs.reshape(c * nb, -1) @ rhs.T).reshape(c, nb, k)
-        return _first_argmin_rows(prod, axis=1)
+        return _first_argmin_blocked(prod, axis=1)
 
     per_cand = 4 * nb * k
     rows_b = _chunked(match, (feat_b, mb), max(1, _MATCH_BYTES // per_cand))
