@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -132,8 +133,30 @@ def _jitted_score_candidate_sets(mesh=None):
     return jax.jit(sharded, static_argnums=(3,))
 
 
-def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, mesh):
-    """score_candidates' default route: whole anchors (all K candidates) per call."""
+def _default_workers(mesh) -> int:
+    """Calls in flight at once: one per CPU core when the GCC runs on the CPU (each call keeps
+    about one core busy; calls from different threads run side by side), two otherwise (one
+    gathers while the other computes); one with a mesh (its devices already split each call)."""
+    if mesh is not None:
+        return 1
+    if jax.default_backend() == "cpu":
+        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return 2
+
+
+def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, mesh, clock,
+                          workers):
+    """score_candidates' default route: whole anchors (all K candidates) per call.
+
+    With one worker the calls are pipelined: the next call's clouds are gathered on the host and
+    dispatched while the one before still runs, and a call's betas are read back only after its
+    successor is queued. With several, each worker thread gathers and runs its own calls, so
+    that many calls run at once (the work of one call does not depend on the others, so the
+    betas are the same whatever the number of workers).
+    """
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm.auto import tqdm
 
     a_rows, k = idx.shape
@@ -142,8 +165,12 @@ def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chun
     per_call = -(-per_call // devices) * devices
     fn = _jitted_score_candidate_sets(mesh)
     beta = np.empty((a_rows, k), np.float32)
+    lock = threading.Lock()
+    starts = range(0, a_rows, per_call)
+
     with tqdm(total=a_rows * k, desc="GCC pairs", unit="pair", disable=not progress) as bar:
-        for start in range(0, a_rows, per_call):
+        def dispatch(start):
+            t0 = time.perf_counter()
             stop = min(start + per_call, a_rows)
             sel = np.arange(start, stop)
             if stop - start < per_call:
@@ -151,15 +178,43 @@ def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chun
             an, cd = rows[sel], idx[sel]
             anchors = {"xyz": place(xyz[an]), "feat": place(local[an]), "mask": place(mask[an])}
             cands = {"xyz": place(xyz[cd]), "feat": place(local[cd]), "mask": place(mask[cd])}
-            out = np.asarray(fn(gcc_params, anchors, cands, gcc_cfg), np.float32)
-            beta[start:stop] = out[: stop - start]
-            bar.update((stop - start) * k)
+            t1 = time.perf_counter()
+            out = fn(gcc_params, anchors, cands, gcc_cfg)
+            with lock:
+                clock["gather"] += t1 - t0
+                clock["gcc"] += time.perf_counter() - t1
+            return start, stop, out
+
+        def finish(start, stop, out):
+            t0 = time.perf_counter()
+            beta[start:stop] = np.asarray(out, np.float32)[: stop - start]
+            with lock:
+                clock["gcc"] += time.perf_counter() - t0
+                bar.update((stop - start) * k)
             faults.point("pseudo-label:chunk")
+
+        if workers <= 1 or len(starts) <= 1:
+            pending = None
+            for start in starts:
+                call = dispatch(start)
+                if pending is not None:
+                    finish(*pending)
+                pending = call
+            if pending is not None:
+                finish(*pending)
+        else:
+            pool = ThreadPoolExecutor(max_workers=min(int(workers), len(starts)))
+            try:
+                for f in [pool.submit(lambda st: finish(*dispatch(st)), st) for st in starts]:
+                    f.result()
+            finally:  # on an error, drop the calls not started yet
+                pool.shutdown(wait=True, cancel_futures=True)
     return beta
 
 
 def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 256, *,
-                     progress: bool = True, score_fn=None, mesh=None, anchors=None) -> np.ndarray:
+                     progress: bool = True, score_fn=None, mesh=None, anchors=None, timings=None,
+                     workers: int | None = None) -> np.ndarray:
     """GCC pair likelihood of every (anchor, candidate) pair.
 
     Args:
@@ -180,6 +235,13 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
         parameters are replicated (same jitted function, one compilation per mesh).
       anchors: optional [A] int, the xyz row of each idx row (default: row i is anchor i, A = S);
         lets a process score its own anchors against clouds gathered into compact arrays.
+      timings: optional dict; the wall time of this function is added to its "gather" and
+        "gcc" entries, split in proportion to the time the workers spent gathering each call's
+        clouds and handing them to the device, and running calls and reading their betas back
+        (with several workers, or the pipelined single worker, the two overlap).
+      workers: calls of the default route in flight at once, each gathered and run by its own
+        thread (None: one per CPU core on the CPU backend, 2 on an accelerator, 1 with a mesh).
+        The betas do not depend on it.
 
     Every call scores whole anchors through ``gcc.score_candidate_sets``, which does each
     anchor's share of the work once for its K candidates (with the default configuration), and
@@ -204,16 +266,37 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
     rows = np.arange(s) if anchors is None else np.asarray(anchors, np.int64)
     if rows.shape != (a_rows,) or (rows.size and (rows.min() < 0 or rows.max() >= s)):
         raise ValueError(f"score_candidates: anchors must be [A={a_rows}] rows in [0, {s}), got shape {rows.shape}")
+    t_start = time.perf_counter()
+    clock = {"gather": 0.0, "gcc": 0.0}
     if mesh is not None:
         from geoadapt_jax import distributed
 
         gcc_params = distributed.replicate(gcc_params, mesh)
         place, devices = (lambda x: distributed.shard_batch(x, mesh)), mesh.devices.size  # noqa: E731
     else:
-        place, devices = jnp.asarray, 1
+        # device_put, not jnp.asarray: the same copy in a third to half of the time on CPU.
+        place, devices = jax.device_put, 1
     if score_fn is None or getattr(gcc_cfg, "context", "none") == "anchor":
-        return _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
-                                     mesh)
+        workers = _default_workers(mesh) if workers is None else int(workers)
+        beta = _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
+                                     mesh, clock, workers)
+    else:
+        beta = _score_independent_pairs(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress,
+                                        place, devices, score_fn, clock)
+    if timings is not None:
+        wall = time.perf_counter() - t_start
+        share = clock["gather"] / max(clock["gather"] + clock["gcc"], 1e-12)
+        timings["gather"] = timings.get("gather", 0.0) + wall * share
+        timings["gcc"] = timings.get("gcc", 0.0) + wall * (1.0 - share)
+    return beta
+
+
+def _score_independent_pairs(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, devices,
+                             score_fn, clock):
+    """score_candidates' route with a ``score_fn``: ``chunk`` independent pairs per call."""
+    from tqdm.auto import tqdm
+
+    a_rows, k = idx.shape
     fn = score_fn
     anchors = np.repeat(rows, k)
     cands = idx.reshape(-1)
@@ -229,9 +312,13 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
             if pad:
                 a = np.concatenate([a, np.full(pad, a[0])])
                 b = np.concatenate([b, np.full(pad, b[0])])
+            t0 = time.perf_counter()
             batch_a = {"xyz": place(xyz[a]), "feat": place(local[a]), "mask": place(mask[a])}
             batch_b = {"xyz": place(xyz[b]), "feat": place(local[b]), "mask": place(mask[b])}
+            t1 = time.perf_counter()
+            clock["gather"] += t1 - t0
             out = np.asarray(fn(gcc_params, batch_a, batch_b, gcc_cfg), np.float32)
+            clock["gcc"] += time.perf_counter() - t1
             beta[start:stop] = out[: stop - start]
             bar.update(stop - start)
             faults.point("pseudo-label:chunk")
@@ -390,13 +477,24 @@ def label_pairs(idx, beta, alpha_pos: float = 0.95, alpha_neg: float = 0.2, *, i
 def generate_pseudo_labels(global_desc, xyz, local, mask, gcc_params, gcc_cfg, *, k: int = 50,
                            alpha_pos: float = 0.95, alpha_neg: float = 0.2, retrieval_chunk: int = 1024,
                            pair_chunk: int = 256, progress: bool = True, score_fn=None,
-                           mesh=None) -> PseudoLabels:
+                           mesh=None, timings=None, workers: int | None = None) -> PseudoLabels:
     """Retrieval + GCC scoring + thresholds in one call (arrays as in the functions above;
-    ``mesh``: optional device mesh for both, see ``retrieve_topk`` / ``score_candidates``)."""
+    ``mesh``: optional device mesh for both, see ``retrieve_topk`` / ``score_candidates``;
+    ``workers`` as ``score_candidates``).
+
+    ``timings``: optional dict; the wall seconds of each part are added to its "retrieval",
+    "gather", "gcc" and "labelling" entries (``score_candidates`` splits gather / gcc).
+    """
+    clock = {} if timings is None else timings
+    t0 = time.perf_counter()
     idx, _ = retrieve_topk(global_desc, k=k, chunk=retrieval_chunk, exclude_self=True, mesh=mesh)
+    clock["retrieval"] = clock.get("retrieval", 0.0) + time.perf_counter() - t0
     beta = score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk=pair_chunk, progress=progress,
-                            score_fn=score_fn, mesh=mesh)
-    return label_pairs(idx, beta, alpha_pos, alpha_neg)
+                            score_fn=score_fn, mesh=mesh, timings=clock, workers=workers)
+    t0 = time.perf_counter()
+    labels = label_pairs(idx, beta, alpha_pos, alpha_neg)
+    clock["labelling"] = clock.get("labelling", 0.0) + time.perf_counter() - t0
+    return labels
 
 
 def statistics(labels: PseudoLabels, positions=None, t_pos: float = 3.0, t_neg: float = 20.0) -> dict:
