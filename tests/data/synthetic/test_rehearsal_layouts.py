@@ -254,10 +254,11 @@ def test_cli_writes_the_mulran_layout(monkeypatch, tmp_path, capsys, caplog, tin
 
 
 def test_demo_datasets_keep_their_hashes(tmp_path):
-    # Folders of the demo written before the other layouts existed are still complete: no casting.
+    # Folders of the demo written before the other layouts existed (generator version 1) are still
+    # complete: no casting. The version-1 worlds are revisit_changes="v1" since generator version 2.
     for name, digest in (("urban_hdl64", "48f953c9431060ba"), ("forest_vlp16", "298d6afbc45016a2")):
         (tmp_path / name).mkdir()
         (tmp_path / name / "meta.json").write_text(json.dumps({"params_hash": digest, "complete": True}))
-    assert generate_demo(tmp_path, progress=False) == {"source": tmp_path / "urban_hdl64",
+    assert generate_demo(tmp_path, progress=False, revisit_changes="v1") == {"source": tmp_path / "urban_hdl64",
                                                        "target": tmp_path / "forest_vlp16"}
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["forest_vlp16", "meta.json", "meta.json", "urban_hdl64"]

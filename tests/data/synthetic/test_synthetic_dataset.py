@@ -30,7 +30,7 @@ def datasets(tmp_path_factory, tiny_sensor, tiny_config):
 
 
 def _on_geometry(world, run, points_world):
-    """Per point: min residual over the run's primitives and the terrain (float64 oracle)."""
+    """Per point: min residual over the run's primitives and its ground (float64 oracle)."""
     prims, valid = world.primitives_for_run(run)
     keep = np.flatnonzero(valid)
     bound = prims.bounding_radius()[keep]
@@ -46,7 +46,7 @@ def _on_geometry(world, run, points_world):
     norm = np.where(kind == 0, box, np.where(kind == 1, cyl, ell))
     res = np.full(len(points_world), np.inf)
     np.minimum.at(res, pi, np.abs(norm - 1.0) * prims.half[idx].min(1))
-    ground = np.abs(points_world[:, 2] - world.height(points_world[:, :2]))
+    ground = np.abs(points_world[:, 2] - world.terrain_for_run(run).height(points_world[:, :2]))
     return np.minimum(res, ground)
 
 

@@ -33,6 +33,7 @@ from geoadapt_jax.data.synthetic.layouts import (
     DATASET_SENSORS, LAYOUT_NAMES, WILD_PLACES_ENVS, WILD_PLACES_VERSIONS, make_layout,
 )
 from geoadapt_jax.data.synthetic.raycast import CastConfig, ScanCaster
+from geoadapt_jax.data.synthetic import revisits
 from geoadapt_jax.data.synthetic.revisits import RevisitChanges, get_revisit_changes
 from geoadapt_jax.data.synthetic.sensors import SENSORS, Sensor, get_sensor
 from geoadapt_jax.data.synthetic.trajectory import held_out_regions, make_runs
@@ -217,7 +218,8 @@ def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, r
             bar.update(scans_per_run - len(todo))
             if todo:
                 prims, valid = w.primitives_for_run(r)
-                caster = ScanCaster(prims, valid, w.terrain_for_run(r), sensor, config, effects=run.sensor)
+                caster = ScanCaster(prims, valid, w.terrain_for_run(r), sensor, config, effects=run.sensor,
+                                    porosity=revisits.porosity_for_run(w, r, prims))
                 run_key = jax.random.fold_in(base_key, r)
                 keys = (jax.random.fold_in(run_key, i) for i in todo)
                 for i, scan in zip(todo, caster.cast_many((run.poses[i] for i in todo), keys)):
@@ -240,7 +242,7 @@ def _generate_locked(root: pathlib.Path, *, world, seed, route_length, layout, r
 
 def _run_record(world, r: int, run) -> dict:
     """What run `r` changed, for meta.json: its sensor's offsets and the scene's changed counts."""
-    from geoadapt_jax.data.synthetic.primitives import CLUTTER, PEDESTRIAN, TRAFFIC, TREE_NEW
+    from geoadapt_jax.data.synthetic.primitives import CLUTTER, FERN, PEDESTRIAN, TRAFFIC, TREE_NEW
 
     prims, valid = world.primitives_for_run(r)
     base = world.primitives.count
@@ -252,7 +254,7 @@ def _run_record(world, r: int, run) -> dict:
             "absent_base_primitives": int(np.sum(~valid[:base])),
             "added": {name: int(np.sum(valid[base:] & (prims.change[base:] == c)))
                       for name, c in (("saplings", TREE_NEW), ("traffic", TRAFFIC), ("pedestrians", PEDESTRIAN),
-                                      ("branches", CLUTTER))}}
+                                      ("branches", CLUTTER), ("ferns", FERN))}}
 
 
 def generate_demo(out: str | pathlib.Path, *, seed: int = 0, progress: bool = True,

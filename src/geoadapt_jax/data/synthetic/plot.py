@@ -3,8 +3,9 @@
   python -m geoadapt_jax.data.synthetic.plot --out docs/img/
 
 writes synthetic_urban.png, synthetic_forest.png (map of the stretch the demo runs cover, with
-the runs and the held-out test regions) and synthetic_scans.png (one scan of each sensor, seen
-from above, coloured by height).
+the runs and the held-out test regions), synthetic_scans.png (one scan of each sensor, seen
+from above, coloured by height) and revisit_forest.png, revisit_urban.png (one place in two
+runs: the scene from above and the scan taken there, before and after the changes between runs).
 """
 
 from __future__ import annotations
@@ -104,6 +105,64 @@ def plot_scans(path: pathlib.Path, *, seed: int = 0):
     plt.close(fig)
 
 
+def plot_revisit(name: str, path: pathlib.Path, *, seed: int = 0, runs: tuple[int, int] = (0, 1),
+                 scans_per_run: int = 500, at: float = 0.5, half: float = 25.0, dpi: int = 70):
+    """One place (the scan nearest `at` of the covered route) in two runs of the realistic world.
+
+    Top row: the scene from above within `half` m (primitives of each run, the run's track);
+    bottom row: the scan each run took there, in world coordinates, coloured by height.
+    """
+    from geoadapt_jax.data.synthetic.revisits import leafiness
+
+    sensor = "vlp16" if name == "forest" else "hdl64"
+    world = make_world(name, seed, route_length=route_length_for(scans_per_run))
+    traj = make_runs(world, max(runs) + 1, scans_per_run, seed, sensor)
+    centre = traj[runs[0]].poses[int(at * scans_per_run), :2, 3]
+    lo, hi = centre - half, centre + half
+    names = list(MATERIALS)
+    fig, axes = plt.subplots(2, 2, figsize=(9, 9))
+    for col, r in enumerate(runs):
+        prims, valid = world.primitives_for_run(r)
+        near = valid & np.all(np.abs(prims.center[:, :2] - centre) < half + prims.bounding_radius()[:, None], axis=1)
+        sub = prims.take(np.flatnonzero(near))
+        sub = sub.take(np.argsort(sub.center[:, 2] + sub.half[:, 2]))
+        ax = axes[0, col]
+        if len(world.terrain.amp):
+            gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
+            ax.contourf(gx, gy, world.terrain_for_run(r).height(np.stack([gx, gy], -1)), levels=15, cmap="Greys",
+                        alpha=0.35)
+        ax.add_collection(PolyCollection(_footprints(sub), facecolors=[_COLOURS[names[m]] for m in sub.material],
+                                         edgecolors="none", alpha=0.75))
+        xy = traj[r].poses[:, :2, 3]
+        ax.plot(xy[:, 0], xy[:, 1], "k-", lw=1.0)
+        k = int(np.argmin(np.linalg.norm(xy - centre, axis=1)))
+        pose = traj[r].poses[k]
+        e = traj[r].sensor
+        title = f"run {r}" + (f", leafiness {leafiness(r):.2f}" if name == "forest" else "")
+        ax.set_title(f"{title}\nmount {e.mount_offset * 100:+.0f} cm, tilt ({e.tilt_deg[0]:+.1f}, "
+                     f"{e.tilt_deg[1]:+.1f}) deg", fontsize=9)
+        caster = ScanCaster(prims, valid, world.terrain_for_run(r), sensor, effects=e,
+                            porosity=world.porosity_for_run(r))
+        scan = caster.cast(pose, jax.random.fold_in(jax.random.key(seed), k))
+        pts = scan.xyz[scan.valid].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+        inside = np.all(np.abs(pts[:, :2] - centre) < half, axis=1)
+        ground = world.height(pts[inside, :2])
+        axes[1, col].scatter(pts[inside, 0], pts[inside, 1], c=pts[inside, 2] - ground, s=0.4, cmap="viridis",
+                             vmin=-0.5, vmax=8)
+        axes[1, col].plot(pose[0, 3], pose[1, 3], "r^", ms=7)
+        axes[1, col].set_title(f"run {r}: scan {k}, {int(scan.valid.sum())} points (height above ground)",
+                               fontsize=9)
+        for ax in axes[:, col]:
+            ax.set_xlim(lo[0], hi[0])
+            ax.set_ylim(lo[1], hi[1])
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=7)
+    fig.suptitle(f"{name} (seed {seed}): the same place in runs {runs[0]} and {runs[1]}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m geoadapt_jax.data.synthetic.plot")
     ap.add_argument("--out", default="docs/img/")
@@ -114,7 +173,9 @@ def main(argv=None):
     for name in ("urban", "forest"):
         plot_world(name, out / f"synthetic_{name}.png", seed=a.seed)
     plot_scans(out / "synthetic_scans.png", seed=a.seed)
-    print(f"wrote {out}/synthetic_{{urban,forest,scans}}.png")
+    plot_revisit("forest", out / "revisit_forest.png", seed=a.seed, runs=(0, 1))
+    plot_revisit("urban", out / "revisit_urban.png", seed=a.seed, runs=(0, 2), half=35.0)
+    print(f"wrote {out}/synthetic_{{urban,forest,scans}}.png and {out}/revisit_{{forest,urban}}.png")
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ REFLECTIVITY = np.array(list(MATERIALS.values()), np.float32)
 # Per-run change classes (see `World.primitives_for_run` and `revisits`): the first four are in
 # every world; the others are added to a run's scene by the revisit changes.
 STATIC, CAR, BUSH, CANOPY = 0, 1, 2, 3
-TREE_NEW, TRAFFIC, PEDESTRIAN, CLUTTER = 4, 5, 6, 7
+TREE_NEW, TRAFFIC, PEDESTRIAN, CLUTTER, FERN = 4, 5, 6, 7, 8
 
 
 class Primitives(NamedTuple):
@@ -51,7 +51,7 @@ class Primitives(NamedTuple):
     kind: [P] int32, BOX, CYLINDER or ELLIPSOID.
     material: [P] int32, index into MATERIALS.
     change: [P] int8, per-run change class (STATIC, CAR, BUSH, CANOPY; a run's additions: TREE_NEW,
-      TRAFFIC, PEDESTRIAN, CLUTTER).
+      TRAFFIC, PEDESTRIAN, CLUTTER, FERN).
     """
 
     center: np.ndarray

@@ -190,11 +190,26 @@ def _intersect(d, o, m, q, slab, ok, t_min):
     return jnp.where(hit, entry, _BIG), face
 
 
-def _nearest_hits(d, center, rot, inv_half, kind, ok, t_min):
+def _uniform_hash(ray_id, prim_id, seed):
+    """[G, R] float32 in [0, 1): a cheap integer hash of (ray, primitive, scan seed), uint32 in."""
+    x = ray_id * jnp.uint32(0x9E3779B1) ^ prim_id[:, None] * jnp.uint32(0x85EBCA77) ^ seed
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    x = x ^ (x >> 16)
+    return (x >> 8).astype(jnp.float32) * jnp.float32(2.0 ** -24)
+
+
+def _nearest_hits(d, center, rot, inv_half, kind, ok, t_min, gaps=None):
     """Nearest hit of each ray among its group's k primitives, one primitive per loop step.
 
     d: [G, R, 3]; center: [G, k, 3]; rot: [G, k, 3, 3]; inv_half: [G, k, 3]; kind: [G, k];
     ok: [G, k] bool. Returns t [G, R] (_BIG = miss), slot [G, R] int32 in [0, k), face [G, R].
+    gaps: None (every primitive solid) or (porosity [G, k] float32, ray_id [G, R] uint32,
+    prim_id [G, k] uint32, seed [] uint32): a ray passes through a primitive, as through a gap in
+    foliage, with that primitive's porosity (a hash of ray, primitive and scan, so the same ray
+    of the same scan always finds the same gaps).
     A loop over k keeps each step's [G, R] working set in cache; broadcasting [G, R, k] at once
     measured about 9x slower on CPU.
     """
@@ -202,18 +217,26 @@ def _nearest_hits(d, center, rot, inv_half, kind, ok, t_min):
     q = jnp.asarray(KIND_QUADRIC)[kind]
     slab = jnp.asarray(KIND_SLAB)[kind]
     k = kind.shape[1]
+    if gaps is not None:
+        porosity, ray_id, prim_id, seed = gaps
 
     def step(carry, xs):
         t_best, slot_best, face_best = carry
-        j, oj, mj, qj, sj, okj = xs
+        if gaps is None:
+            j, oj, mj, qj, sj, okj = xs
+        else:
+            j, oj, mj, qj, sj, okj, pj, idj = xs
         t, face = _intersect(d, oj, mj, qj, sj, okj, t_min)
+        if gaps is not None:
+            t = jnp.where(_uniform_hash(ray_id, idj, seed) < pj[:, None], _BIG, t)
         better = t < t_best
         return (jnp.where(better, t, t_best), jnp.where(better, j, slot_best),
                 jnp.where(better, face, face_best)), None
 
     shape = d.shape[:2]
     init = (jnp.full(shape, _BIG, jnp.float32), jnp.zeros(shape, jnp.int32), jnp.zeros(shape, jnp.int32))
-    xs = (jnp.arange(k, dtype=jnp.int32),) + tuple(jnp.swapaxes(x, 0, 1) for x in (o, m, q, slab, ok))
+    per_slot = (o, m, q, slab, ok) if gaps is None else (o, m, q, slab, ok, porosity, prim_id)
+    xs = (jnp.arange(k, dtype=jnp.int32),) + tuple(jnp.swapaxes(x, 0, 1) for x in per_slot)
     (t, slot, face), _ = jax.lax.scan(step, init, xs)
     return t, slot, face
 
@@ -316,7 +339,13 @@ def _finish(d_w, d_s, scene: Scene, slot, t_prim, face, cut, ter: LocalTerrain, 
     return xyz, jnp.where(valid, intensity, 0.0), valid, hit, uncertain
 
 
-def _cast_culled(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, config: CastConfig) -> ScanArrays:
+def _gap_seed(key):
+    """The scan's seed of foliage gaps (its own stream: the noise keys split from `key` stay as they are)."""
+    return jax.random.bits(jax.random.fold_in(key, 0x6A9), (), jnp.uint32)
+
+
+def _cast_culled(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, config: CastConfig,
+                 porosity=None) -> ScanArrays:
     e, a = sensor.beams, sensor.azimuth_steps
     s = sector_count(a, config.sectors)
     k = min(config.per_sector, scene.valid.shape[0])
@@ -349,8 +378,12 @@ def _cast_culled(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, c
     ok = vals > fmin
     overflow = jnp.maximum(jnp.sum(overlap, -1) - k, 0).astype(jnp.int32)
 
+    gaps = None
+    if porosity is not None:
+        ray_id = jnp.arange(e * a, dtype=jnp.uint32).reshape(e, s, a // s).transpose(1, 0, 2).reshape(s, -1)
+        gaps = (porosity[idx], ray_id, scene.prim_id[idx].astype(jnp.uint32), _gap_seed(key))
     t_prim, best, face = _nearest_hits(d_sec, scene.center[idx], scene.rot[idx], scene.inv_half[idx],
-                                       scene.kind[idx], ok, sensor.min_range)
+                                       scene.kind[idx], ok, sensor.min_range, gaps)
     slot = jnp.take_along_axis(idx, best, -1)  # [S, Rs] buffer index
 
     def to_beam_major(x):
@@ -363,12 +396,17 @@ def _cast_culled(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, c
     return ScanArrays(xyz, intensity, valid, hit, overflow, uncertain)
 
 
-def _cast_all(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, config: CastConfig) -> ScanArrays:
+def _cast_all(scene: Scene, rot_ws, ter: LocalTerrain, key, sensor: Sensor, config: CastConfig,
+              porosity=None) -> ScanArrays:
     """Every ray against every buffer primitive, no culling (the baseline and the test oracle)."""
     d_s = jnp.asarray(sensor.directions(), jnp.float32).reshape(-1, 3)
     d_w = d_s @ rot_ws.T
+    gaps = None
+    if porosity is not None:
+        gaps = (porosity[None], jnp.arange(d_s.shape[0], dtype=jnp.uint32)[None],
+                scene.prim_id[None].astype(jnp.uint32), _gap_seed(key))
     t_prim, slot, face = _nearest_hits(d_w[None], scene.center[None], scene.rot[None], scene.inv_half[None],
-                                       scene.kind[None], scene.valid[None], sensor.min_range)
+                                       scene.kind[None], scene.valid[None], sensor.min_range, gaps)
     cut = jnp.full(t_prim.shape[1:], _BIG, jnp.float32)
     xyz, intensity, valid, hit, uncertain = _finish(d_w, d_s, scene, slot[0], t_prim[0], face[0], cut, ter, key,
                                                     sensor, config)
@@ -379,7 +417,8 @@ cast_scene = jax.jit(_cast_culled, static_argnames=("sensor", "config"))
 cast_scene.__doc__ = """Jitted culled cast of one sensor-centred `Scene` (see `ScanCaster`).
 
 Args: scene (capacity C), rot_ws [3, 3] float32 sensor-to-world rotation, terrain `LocalTerrain`,
-key (consumed: range noise, dropout, intensity noise), sensor and config static.
+key (consumed: range noise, dropout, intensity noise, foliage gaps), sensor and config static,
+porosity: None (solid primitives) or [C] float32, the chance a ray passes through each.
 Returns `ScanArrays`.
 """
 cast_scene_all = jax.jit(_cast_all, static_argnames=("sensor", "config"))
@@ -423,17 +462,22 @@ class ScanCaster:
 
     prims: the primitives of the run; valid: [P] bool, primitives present in this run;
     terrain: the run's `Terrain`; effects: the run's extra range noise and dropout
-    (`revisits.SensorEffects`; None or neutral: the sensor's own only).
+    (`revisits.SensorEffects`; None or neutral: the sensor's own only); porosity: None (every
+    primitive solid) or [P] float, the chance that a ray passes through each (foliage gaps).
     """
 
     def __init__(self, prims: Primitives, valid: np.ndarray, terrain: Terrain, sensor: Sensor | str,
-                 config: CastConfig = CastConfig(), effects: SensorEffects | None = None):
+                 config: CastConfig = CastConfig(), effects: SensorEffects | None = None,
+                 porosity: np.ndarray | None = None):
         self.sensor = get_sensor(sensor)
         self.config = config
         self.effects = effects if effects is not None and effects.changes_returns else None
         keep = np.flatnonzero(valid)
         self.ids = keep.astype(np.int32)
         self.prims = prims.take(keep)
+        self.porosity = None
+        if porosity is not None and np.any(np.asarray(porosity)[keep] > 0):
+            self.porosity = np.asarray(porosity, np.float32)[keep]
         self.radius = self.prims.bounding_radius()
         self.grid = CullGrid(self.prims.center, self.radius)
         self.terrain = terrain
@@ -476,7 +520,15 @@ class ScanCaster:
             valid=padded(np.ones(n, bool), False),
             reach=np.float32(reach),
         )
+        self._last = (cand, pad)
         return scene, n_in_range
+
+    def _porosity(self) -> np.ndarray | None:
+        """[C] float32 porosity of the buffer the last `scene` call filled (None when all solid)."""
+        if self.porosity is None:
+            return None
+        cand, pad = self._last
+        return np.concatenate([self.porosity[cand], np.zeros(pad, np.float32)])
 
     def local_terrain(self, origin: np.ndarray) -> LocalTerrain:
         t = self.terrain
@@ -488,14 +540,13 @@ class ScanCaster:
         """Starts the cast of the scan at `pose` [4, 4] (T_world_sensor); returns a handle for `fetch`."""
         pose = np.asarray(pose, np.float64)
         origin = pose[:3, 3]
-        if brute:  # every primitive of the run, no culling at all
-            scene, n = self.scene(origin, capacity=max(len(self.ids), 1))
-            out = cast_scene_all(scene, pose[:3, :3].astype(np.float32), self.local_terrain(origin), key,
-                                 sensor=self.sensor, config=self.config)
-        else:
-            scene, n = self.scene(origin)
-            out = cast_scene(scene, pose[:3, :3].astype(np.float32), self.local_terrain(origin), key,
-                             sensor=self.sensor, config=self.config)
+        scene, n = self.scene(origin, capacity=max(len(self.ids), 1) if brute else None)
+        # Porous scenes pass their porosity; solid ones call the caster exactly as version 1 did.
+        porosity = self._porosity()
+        porous = {} if porosity is None else {"porosity": porosity}
+        fn = cast_scene_all if brute else cast_scene  # brute: every primitive of the run, no culling
+        out = fn(scene, pose[:3, :3].astype(np.float32), self.local_terrain(origin), key, sensor=self.sensor,
+                 config=self.config, **porous)
         return out, n, key
 
     def fetch(self, handle) -> Scan:
@@ -542,12 +593,14 @@ def cast_scan(world, pose: np.ndarray, sensor: Sensor | str, *, key=None, run: i
               config: CastConfig = CastConfig(), brute: bool = False) -> Scan:
     """Casts one scan of `sensor` at `pose` ([4, 4] float64 T_world_sensor) in run `run` of `world`.
 
-    The run's scene and ground are the world's (`World.primitives_for_run`, `terrain_for_run`);
+    The run's scene, foliage gaps and ground are the world's (`World.primitives_for_run`,
+    `porosity_for_run`, `terrain_for_run`);
     a run's extra range noise and dropout (`Run.sensor`) are the generator's, not applied here.
 
     `key` (consumed for noise and dropout) defaults to ``jax.random.key(0)``. For many scans build
     one `ScanCaster` (``world.caster(sensor, run)``) instead: this rebuilds the culling grid.
     """
     prims, valid = world.primitives_for_run(run)
-    caster = ScanCaster(prims, valid, world.terrain_for_run(run), sensor, config)
+    caster = ScanCaster(prims, valid, world.terrain_for_run(run), sensor, config,
+                        porosity=world.porosity_for_run(run))
     return caster.cast(pose, jax.random.key(0) if key is None else key, brute=brute)

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from geoadapt_jax.data.synthetic.primitives import (
-    BUSH, CANOPY, CLUTTER, CYLINDER, ELLIPSOID, BOX, MATERIAL_IDS, PEDESTRIAN, TRAFFIC, TREE_NEW, Primitives,
+    BUSH, CANOPY, CLUTTER, CYLINDER, ELLIPSOID, BOX, FERN, MATERIAL_IDS, PEDESTRIAN, TRAFFIC, TREE_NEW, Primitives,
     Terrain, rot_y, rot_z,
 )
 
@@ -49,11 +49,21 @@ FALL_PER_RUN = 0.02  # probability that a standing tree falls before the next ru
 SAPLING_DENSITY = 0.003  # per m^2 within SAPLING_WIDTH m of the route (forest)
 SAPLING_WIDTH = 40.0
 SAPLING_APPEAR = 0.35  # geometric: run at which a sapling first stands (0, 1, 2, ...)
-# seasons
-BROADLEAF_CROWN = (0.75, 1.0)  # crown scale from leaf-off (0) to full leaf (1)
+# seasons: runs a season apart; each run's leafiness follows its date (1 mid-July, 0 mid-January)
+RUN_INTERVAL_DAYS = 91.0  # instead of version 1's 7
+LEAF_PEAK_DOY = 196.0
+DECIDUOUS = 0.7  # share of broadleaf crowns that drop their leaves
+LEAF_OUT = (0.15, 0.6)  # a deciduous crown is in leaf when the run's leafiness exceeds its threshold
+POROSITY = {"leaf": 0.25, "bare": 0.92, "conifer": 0.2, "bush": 0.3, "bush_bare": 0.7}  # gap fractions
+BROADLEAF_CROWN = (0.85, 1.0)  # in-leaf crown scale from leafiness 0 to 1
 CONIFER_CROWN = (0.97, 1.03)
 BUSH_SCALE = (0.7, 1.1)
 BUSH_DIEBACK = 0.3  # extra share of bushes gone in leaf-off
+# The seasonal ground layer (ferns, tussocks, herbs; forest): drawn afresh each run, denser in leaf.
+FERN_DENSITY = 0.18  # per m^2 at full leaf (x (0.5 + 0.5 leafiness)), within FERN_WIDTH m of the route
+FERN_WIDTH = 20.0
+FERN_HEIGHT, FERN_RADIUS = (0.5, 1.5), (0.3, 1.0)  # metres
+FERN_POROSITY = 0.4
 # vehicles
 TRAFFIC_SPACING = 35.0  # metres of route per oncoming vehicle (urban)
 PEDESTRIAN_SPACING = {"urban": 25.0, "campus": 20.0}
@@ -205,6 +215,8 @@ def scene_for_run(world, run: int, prims: Primitives, valid: np.ndarray) -> tupl
         _trees(world, run, prims, trunk, crown, owner, center, rot, half, valid, extra)
     if ch.has("seasons"):
         _seasons(world, run, prims, crown, center, half, valid)
+        if world.name == "forest":
+            _ferns(world, run, extra)
     if ch.has("vehicles") and world.name in PEDESTRIAN_SPACING:
         _vehicles(world, run, extra)
     if ch.has("ground") and world.name == "forest":
@@ -253,12 +265,18 @@ def _trees(world, run, prims, trunk, crown, owner, center, rot, half, valid, ext
         az = np.arctan2(away[:, 1], away[:, 0]) + fall_dir[f]
         length = 2 * new_hz[f]
         r = prims.half[trunk[f], 0]
-        end = xy + np.stack([np.cos(az), np.sin(az)], 1) * length[:, None]
-        z0, z1 = world.terrain.height(xy) + r, world.terrain.height(end) + r
-        elev = np.arctan2(z1 - z0, length)
-        run_len = length * np.cos(elev)
-        end = xy + np.stack([np.cos(az), np.sin(az)], 1) * run_len[:, None]
-        center[trunk[f]] = np.concatenate([(xy + end) / 2, ((z0 + z1) / 2)[:, None]], 1)
+        u = np.stack([np.cos(az), np.sin(az)], 1)
+        z0 = world.terrain.height(xy) + r
+        run_len = length
+        for _ in range(3):  # the horizontal reach that keeps the trunk's length on a slope
+            dz = world.terrain.height(xy + u * run_len[:, None]) + r - z0
+            run_len = np.sqrt(np.maximum(length ** 2 - dz ** 2, (0.5 * length) ** 2))
+        end = xy + u * run_len[:, None]
+        vec = np.concatenate([end - xy, (world.terrain.height(end) + r - z0)[:, None]], 1)
+        span = np.linalg.norm(vec, axis=1)
+        elev = np.arcsin(vec[:, 2] / span)
+        center[trunk[f]] = np.concatenate([xy, z0[:, None]], 1) + vec / 2
+        half[trunk[f], 2] = span / 2
         rot[trunk[f]] = rot_z(az) @ rot_y(np.pi / 2 - elev)
     else:  # felled street and park trees are removed
         valid[trunk[fallen]] = False
@@ -292,9 +310,57 @@ def _saplings(world, run, extra):
               "foliage", TREE_NEW)
 
 
+_DAY = 86400.0
+EPOCH = 1.6e9  # seconds; the first run starts on this day (trajectory._EPOCH)
+
+
+def run_day(changes: RevisitChanges, run: int) -> float:
+    """Days from the first run's start to run `run`'s (a week apart in version 1, a season with "seasons")."""
+    return run * (RUN_INTERVAL_DAYS if changes.has("seasons") else 7.0)
+
+
+def leafiness(run: int) -> float:
+    """The foliage of run `run`'s season, in [0, 1]: 1 at mid-July, 0 at mid-January (runs a season apart)."""
+    doy = ((EPOCH / _DAY + run * RUN_INTERVAL_DAYS) % 365.25)
+    return float(0.5 + 0.5 * np.cos(2 * np.pi * (doy - LEAF_PEAK_DOY) / 365.25))
+
+
+def _crown_kinds(world, prims: Primitives, crown: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per crown: conifer [n] bool (tall, narrow), deciduous [n] bool, leaf-out threshold [n]."""
+    conifer = prims.half[crown, 2] > prims.half[crown, :2].mean(1)
+    rng = _world_rng(world, "seasons")
+    deciduous = (rng.random(len(crown)) < DECIDUOUS) & ~conifer
+    return conifer, deciduous, rng.uniform(*LEAF_OUT, len(crown))
+
+
+def porosity_for_run(world, run: int, prims: Primitives) -> np.ndarray | None:
+    """[P'] float, the chance that a ray passes through each of run `run`'s primitives (its
+    `primitives_for_run`), or None when all are solid (the "seasons" group off).
+
+    Foliage is not solid: a beam finds a gap through an in-leaf crown with `POROSITY["leaf"]`,
+    through a bare deciduous crown (its branches only) with `POROSITY["bare"]`, through a bush
+    with a chance between `POROSITY["bush"]` (full leaf) and `POROSITY["bush_bare"]` (leaf-off).
+    """
+    if not world.changes.has("seasons"):
+        return None
+    base = world.primitives
+    out = np.zeros(prims.count, np.float32)
+    crown = np.flatnonzero(base.change == CANOPY)
+    conifer, deciduous, threshold = _crown_kinds(world, base, crown)
+    leaf = leafiness(run)
+    bare = deciduous & (leaf <= threshold)
+    out[crown] = np.where(conifer, POROSITY["conifer"], np.where(bare, POROSITY["bare"], POROSITY["leaf"]))
+    bush = np.flatnonzero(base.change == BUSH)
+    out[bush] = POROSITY["bush_bare"] + (POROSITY["bush"] - POROSITY["bush_bare"]) * leaf
+    new_crown = (prims.change == TREE_NEW) & (prims.kind == ELLIPSOID)
+    out[new_crown] = POROSITY["leaf"]
+    out[prims.change == FERN] = FERN_POROSITY
+    return out
+
+
 def _seasons(world, run, prims, crown, center, half, valid):
     rng = _rng(world, run, "seasons")
-    leaf = rng.uniform(0.0, 1.0)  # the run's season: 0 leaf-off, 1 full leaf
+    leaf = leafiness(run)
     jitter = rng.uniform(0.95, 1.05, len(crown))
     conifer_s = rng.uniform(*CONIFER_CROWN, len(crown))
     bush = np.flatnonzero(prims.change == BUSH)
@@ -309,6 +375,24 @@ def _seasons(world, run, prims, crown, center, half, valid):
     half[bush] *= bs
     center[bush, 2] -= (1.0 - bs) * 0.6 * old  # bushes stay on the ground (centre 0.6 rz above it)
     valid[bush[gone]] = False
+
+
+def _ferns(world, run, extra):
+    rng = np.random.default_rng([world.seed, 7919, run, _STREAM["seasons"], 1])
+    route = world.route
+    lo, hi = route.min(0) - FERN_WIDTH, route.max(0) + FERN_WIDTH
+    m = rng.poisson(FERN_DENSITY * (0.5 + 0.5 * leafiness(run)) * np.prod(hi - lo))
+    xy = rng.uniform(lo, hi, (m, 2))
+    rxy = rng.uniform(*FERN_RADIUS, (m, 2))
+    h = rng.uniform(*FERN_HEIGHT, m)
+    yaw = rng.uniform(0, np.pi, m)
+    d, _ = cKDTree(_route_points(route)[0]).query(xy)
+    keep = (d <= FERN_WIDTH) & (d >= rxy.max(1) + 1.0)  # the track itself stays clear
+    xy, rxy, h, yaw = xy[keep], rxy[keep], h[keep], yaw[keep]
+    # An ellipsoid of height h standing on the ground (centre at 0.4 h, semi-axis 0.6 h: partly sunk).
+    z = world.terrain.height(xy) + 0.4 * h
+    extra.add(ELLIPSOID, np.concatenate([xy, z[:, None]], 1), np.concatenate([rxy, 0.6 * h[:, None]], 1), rot_z(yaw),
+              "foliage", FERN)
 
 
 def _vehicles(world, run, extra):

@@ -137,7 +137,7 @@ def make_runs(world, runs: int, scans_per_run: int, seed: int, sensor: Sensor | 
         poses[:, :3, 3] = np.concatenate([xy, (ground + sensor.mount_height + effects.mount_offset)[:, None]], 1)
         speed = world.speed * rng.uniform(0.85, 1.15)
         travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-        t0 = _EPOCH + r * 7 * 86400.0 + rng.uniform(8, 16) * 3600.0
+        t0 = _EPOCH + revisits.run_day(world.changes, r) * 86400.0 + rng.uniform(8, 16) * 3600.0
         out.append(Run(poses, t0 + travelled / speed, s, reverse, offset, effects))
     return out
 

@@ -81,6 +81,11 @@ class World:
         half[canopy] *= canopy_scale[:, None]
         return revisits.scene_for_run(self, run, p._replace(center=center, half=half), valid)
 
+    def porosity_for_run(self, run: int) -> np.ndarray | None:
+        """[P'] float, the chance a ray passes through each of the run's primitives (foliage
+        gaps, the "seasons" group), or None when every primitive is solid."""
+        return revisits.porosity_for_run(self, run, self.primitives_for_run(run)[0])
+
     def terrain_for_run(self, run: int) -> Terrain:
         """The ground of run `run` (the world's terrain unless the "ground" group changes it)."""
         return revisits.terrain_for_run(self, run)
