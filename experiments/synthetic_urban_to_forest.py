@@ -20,10 +20,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = base_config()
     c.experiment = "synthetic_urban_to_forest"
     c.source = dataset("synthetic", "data/synthetic", "sim-urban (HDL-64E)")
-    c.source.generate = ml_collections.ConfigDict(dict(world="urban", sensor="hdl64", runs=4, scans_per_run=500, seed=0))
+    # revisit_changes: what differs between runs of a world (docs/synthetic.md, "Changes between
+    # runs"); "v1" regenerates the worlds of generator version 1, where only cars, bushes and
+    # canopies changed.
+    c.source.generate = ml_collections.ConfigDict(dict(world="urban", sensor="hdl64", runs=4, scans_per_run=500, seed=0,
+                                                       revisit_changes="realistic"))
     c.source.holdout_runs = [3]
     c.target = dataset("synthetic", "data/synthetic", "sim-forest (VLP-16)")
-    c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=0))
+    c.target.generate = ml_collections.ConfigDict(dict(world="forest", sensor="vlp16", runs=4, scans_per_run=500, seed=0,
+                                                       revisit_changes="realistic"))
 
     # Yaw-invariant point features (the reverse traversals then look alike without having to
     # learn rotation invariance) and L2-normalised descriptors with a 0.2 margin.

@@ -115,7 +115,8 @@ def open_dataset(section) -> Any:
         g = section.generate
         t0 = time.perf_counter()
         root = synthetic.generate_dataset(world=g.world, sensor=g.sensor, runs=int(g.runs),
-                                          scans_per_run=int(g.scans_per_run), seed=int(g.seed), out=root)
+                                          scans_per_run=int(g.scans_per_run), seed=int(g.seed), out=root,
+                                          revisit_changes=g.get("revisit_changes"))
         dt = time.perf_counter() - t0
         if dt > 2.0:
             _say(f"  simulated {g.world} world ({g.sensor}, {g.runs} runs x {g.scans_per_run} scans) ready in {dt:.0f} s")
