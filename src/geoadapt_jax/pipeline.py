@@ -665,7 +665,8 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     what = (f"inter-sequence protocol at {proto.radius:g} m" if proto.kind == "inter_sequence" else
             f"intra-sequence protocol (one run) at {proto.radius:g} m, {proto.time_window:g} s window")
     _say(f"stage evaluate: {len(rows)} target clouds, {int(proto.query.sum())} "
-         f"{'in test regions' if proto.database.all() else 'queries'}, {len(np.unique(proto.run_ids))} runs, {what}")
+         f"{'in test regions' if proto.kind == 'inter_sequence' and proto.database.all() else 'queries'}, "
+         f"{len(np.unique(proto.run_ids))} runs, {what}")
     methods, curves = {}, {}
 
     def record(name, r):
