@@ -23,7 +23,7 @@ from matplotlib.collections import PolyCollection  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
 from geoadapt_jax.data.synthetic.generate import route_length_for  # noqa: E402
-from geoadapt_jax.data.synthetic.primitives import BOX, CYLINDER, KIND_NAMES, MATERIALS  # noqa: E402
+from geoadapt_jax.data.synthetic.primitives import BOX, CYLINDER, FERN, KIND_NAMES, MATERIALS  # noqa: E402
 from geoadapt_jax.data.synthetic.raycast import ScanCaster  # noqa: E402
 from geoadapt_jax.data.synthetic.trajectory import held_out_regions, make_runs  # noqa: E402
 from geoadapt_jax.data.synthetic.worlds import make_world  # noqa: E402
@@ -124,15 +124,21 @@ def plot_revisit(name: str, path: pathlib.Path, *, seed: int = 0, runs: tuple[in
     for col, r in enumerate(runs):
         prims, valid = world.primitives_for_run(r)
         near = valid & np.all(np.abs(prims.center[:, :2] - centre) < half + prims.bounding_radius()[:, None], axis=1)
-        sub = prims.take(np.flatnonzero(near))
-        sub = sub.take(np.argsort(sub.center[:, 2] + sub.half[:, 2]))
+        por = world.porosity_for_run(r)
+        por = np.zeros(prims.count) if por is None else por
+        idx = np.flatnonzero(near)
+        idx = idx[np.argsort(prims.center[idx, 2] + prims.half[idx, 2])]
+        sub, por = prims.take(idx), por[idx]
         ax = axes[0, col]
         if len(world.terrain.amp):
             gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 80), np.linspace(lo[1], hi[1], 80))
             ax.contourf(gx, gy, world.terrain_for_run(r).height(np.stack([gx, gy], -1)), levels=15, cmap="Greys",
                         alpha=0.35)
-        ax.add_collection(PolyCollection(_footprints(sub), facecolors=[_COLOURS[names[m]] for m in sub.material],
-                                         edgecolors="none", alpha=0.75))
+        # Bare crowns (mostly gaps) in outline, the seasonal ground layer in a lighter green.
+        colour = [_COLOURS[names[m]] if c != FERN else "#9fd17a" for m, c in zip(sub.material, sub.change)]
+        bare = por > 0.9
+        ax.add_collection(PolyCollection(_footprints(sub), facecolors=[("none" if b else c) for b, c in zip(bare, colour)],
+                                         edgecolors=[(c if b else "none") for b, c in zip(bare, colour)], alpha=0.75))
         xy = traj[r].poses[:, :2, 3]
         ax.plot(xy[:, 0], xy[:, 1], "k-", lw=1.0)
         k = int(np.argmin(np.linalg.norm(xy - centre, axis=1)))
