@@ -171,3 +171,22 @@ def test_summary_line_format():
     line = bench.summary_line(row, 1.0312)
     assert re.fullmatch(r"pairs_per_s=\d+ peak_rss_mib=\d+ exponent=\d+\.\d{3}", line)
     assert line == "pairs_per_s=7012 peak_rss_mib=4322 exponent=1.031"
+
+
+def test_match_points_matches_against_the_first_rows_of_each_candidate():
+    cfg = gcc.GCCConfig(num_corr=16, hidden=(8,))
+    params = gcc.init_gcc(jax.random.key(2), cfg)
+    xyz, feat, mask = _clouds(np.random.default_rng(8), 7, 32, 4)
+    idx, _ = pl.retrieve_topk(np.random.default_rng(9).normal(size=(7, 5)).astype(np.float32), k=3)
+    full = pl.score_candidates(params, cfg, xyz, feat, mask, idx, chunk=6, progress=False)
+    same = pl.score_candidates(params, cfg, xyz, feat, mask, idx, chunk=6, progress=False, match_points=32)
+    np.testing.assert_array_equal(full, same)  # all the rows: nothing changes
+    sub = pl.score_candidates(params, cfg, xyz, feat, mask, idx, chunk=6, progress=False, match_points=20)
+    one = jax.jit(gcc.pair_likelihood, static_argnums=(7,))
+    for a in (0, 3, 6):  # oracle: the pair with the candidate cut to its first 20 rows
+        for j, b in enumerate(idx[a]):
+            want = one(params, xyz[a], feat[a], mask[a], xyz[b, :20], feat[b, :20], mask[b, :20], cfg)
+            assert sub[a, j] == pytest.approx(float(want), rel=1e-4, abs=1e-6)
+    assert not np.array_equal(sub, full)  # control: fewer rows to match, other betas
+    with pytest.raises(ValueError, match="match_points"):
+        pl.score_candidates(params, cfg, xyz, feat, mask, idx, progress=False, match_points=0)

@@ -145,7 +145,7 @@ def _default_workers(mesh) -> int:
 
 
 def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, mesh, clock,
-                          workers):
+                          workers, cand_rows=slice(None)):
     """score_candidates' default route: whole anchors (all K candidates) per call.
 
     With one worker the calls are pipelined: the next call's clouds are gathered on the host and
@@ -177,7 +177,8 @@ def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chun
                 sel = np.concatenate([sel, np.full(per_call - (stop - start), start)])
             an, cd = rows[sel], idx[sel]
             anchors = {"xyz": place(xyz[an]), "feat": place(local[an]), "mask": place(mask[an])}
-            cands = {"xyz": place(xyz[cd]), "feat": place(local[cd]), "mask": place(mask[cd])}
+            cands = {"xyz": place(xyz[cd, cand_rows]), "feat": place(local[cd, cand_rows]),
+                     "mask": place(mask[cd, cand_rows])}
             t1 = time.perf_counter()
             out = fn(gcc_params, anchors, cands, gcc_cfg)
             with lock:
@@ -214,7 +215,7 @@ def _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chun
 
 def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 256, *,
                      progress: bool = True, score_fn=None, mesh=None, anchors=None, timings=None,
-                     workers: int | None = None) -> np.ndarray:
+                     workers: int | None = None, match_points: int | None = None) -> np.ndarray:
     """GCC pair likelihood of every (anchor, candidate) pair.
 
     Args:
@@ -242,6 +243,12 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
       workers: calls of the default route in flight at once, each gathered and run by its own
         thread (None: one per CPU core on the CPU backend, 2 on an accelerator, 1 with a mesh).
         The betas do not depend on it.
+      match_points: an option, off by default (None): match each anchor's kept rows against
+        only the first `match_points` rows of every candidate (preprocessing shuffles a
+        cloud's points, so they are a uniform sample of it) instead of all N. The matching,
+        most of the GCC's time at N = 1024, shrinks in proportion, but the correspondences are
+        found among fewer points and the betas change (measured on the demo in
+        benchmarks/RESULTS.md, "Pseudo-labelling at scale"). Anchors keep all their rows.
 
     Every call scores whole anchors through ``gcc.score_candidate_sets``, which does each
     anchor's share of the work once for its K candidates (with the default configuration), and
@@ -263,6 +270,9 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
                          f" got {xyz.shape}, {local.shape}, {mask.shape}")
     if idx.size and (idx.min() < 0 or idx.max() >= s):
         raise ValueError(f"score_candidates: candidate index out of range [0, {s}): {idx.min()}..{idx.max()}")
+    if match_points is not None and not 1 <= int(match_points):
+        raise ValueError(f"score_candidates: match_points must be >= 1 or None, got {match_points}")
+    cand_rows = slice(None) if match_points is None else slice(0, int(match_points))
     rows = np.arange(s) if anchors is None else np.asarray(anchors, np.int64)
     if rows.shape != (a_rows,) or (rows.size and (rows.min() < 0 or rows.max() >= s)):
         raise ValueError(f"score_candidates: anchors must be [A={a_rows}] rows in [0, {s}), got shape {rows.shape}")
@@ -279,10 +289,10 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
     if score_fn is None or getattr(gcc_cfg, "context", "none") == "anchor":
         workers = _default_workers(mesh) if workers is None else int(workers)
         beta = _score_candidate_rows(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress, place,
-                                     mesh, clock, workers)
+                                     mesh, clock, workers, cand_rows)
     else:
         beta = _score_independent_pairs(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, int(chunk), progress,
-                                        place, devices, score_fn, clock)
+                                        place, devices, score_fn, clock, cand_rows)
     if timings is not None:
         wall = time.perf_counter() - t_start
         share = clock["gather"] / max(clock["gather"] + clock["gcc"], 1e-12)
@@ -292,7 +302,7 @@ def score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk: int = 25
 
 
 def _score_independent_pairs(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, chunk, progress, place, devices,
-                             score_fn, clock):
+                             score_fn, clock, cand_rows=slice(None)):
     """score_candidates' route with a ``score_fn``: ``chunk`` independent pairs per call."""
     from tqdm.auto import tqdm
 
@@ -314,7 +324,8 @@ def _score_independent_pairs(gcc_params, gcc_cfg, xyz, local, mask, idx, rows, c
                 b = np.concatenate([b, np.full(pad, b[0])])
             t0 = time.perf_counter()
             batch_a = {"xyz": place(xyz[a]), "feat": place(local[a]), "mask": place(mask[a])}
-            batch_b = {"xyz": place(xyz[b]), "feat": place(local[b]), "mask": place(mask[b])}
+            batch_b = {"xyz": place(xyz[b, cand_rows]), "feat": place(local[b, cand_rows]),
+                       "mask": place(mask[b, cand_rows])}
             t1 = time.perf_counter()
             clock["gather"] += t1 - t0
             out = np.asarray(fn(gcc_params, batch_a, batch_b, gcc_cfg), np.float32)
@@ -477,10 +488,11 @@ def label_pairs(idx, beta, alpha_pos: float = 0.95, alpha_neg: float = 0.2, *, i
 def generate_pseudo_labels(global_desc, xyz, local, mask, gcc_params, gcc_cfg, *, k: int = 50,
                            alpha_pos: float = 0.95, alpha_neg: float = 0.2, retrieval_chunk: int = 1024,
                            pair_chunk: int = 256, progress: bool = True, score_fn=None,
-                           mesh=None, timings=None, workers: int | None = None) -> PseudoLabels:
+                           mesh=None, timings=None, workers: int | None = None,
+                           match_points: int | None = None) -> PseudoLabels:
     """Retrieval + GCC scoring + thresholds in one call (arrays as in the functions above;
     ``mesh``: optional device mesh for both, see ``retrieve_topk`` / ``score_candidates``;
-    ``workers`` as ``score_candidates``).
+    ``workers`` and ``match_points`` as ``score_candidates``).
 
     ``timings``: optional dict; the wall seconds of each part are added to its "retrieval",
     "gather", "gcc" and "labelling" entries (``score_candidates`` splits gather / gcc).
@@ -490,7 +502,8 @@ def generate_pseudo_labels(global_desc, xyz, local, mask, gcc_params, gcc_cfg, *
     idx, _ = retrieve_topk(global_desc, k=k, chunk=retrieval_chunk, exclude_self=True, mesh=mesh)
     clock["retrieval"] = clock.get("retrieval", 0.0) + time.perf_counter() - t0
     beta = score_candidates(gcc_params, gcc_cfg, xyz, local, mask, idx, chunk=pair_chunk, progress=progress,
-                            score_fn=score_fn, mesh=mesh, timings=clock, workers=workers)
+                            score_fn=score_fn, mesh=mesh, timings=clock, workers=workers,
+                            match_points=match_points)
     t0 = time.perf_counter()
     labels = label_pairs(idx, beta, alpha_pos, alpha_neg)
     clock["labelling"] = clock.get("labelling", 0.0) + time.perf_counter() - t0
