@@ -15,7 +15,9 @@ Groups and what they model (magnitudes are the module constants below; docs/synt
   trees     wind sway (tilt about the base), trunk displacement (irregular stems seen from
             another side), growth, fallen trees (lying on the ground in the forest, removed in
             town) and new saplings (forest);
-  seasons   broadleaf crown and understorey density (crown and bush size, bushes dying back);
+  seasons   runs a season apart; porous foliage (beams pass through gaps), deciduous crowns
+            bare in leaf-off, crown and bush size, bushes dying back, and the forest's seasonal
+            ground layer of ferns and herbs drawn afresh each run (`porosity_for_run`);
   vehicles  oncoming traffic and pedestrians on the sidewalks (urban), pedestrians (campus);
   ground    small-scale relief of the forest floor and fallen branches (forest);
   sensor    mounting height and tilt (in the poses, so ground truth stays exact), range noise
