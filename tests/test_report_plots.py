@@ -57,7 +57,7 @@ def test_paper_numbers_by_shift(tmp_path):
     theirs = [report.PAPER_RESULTS["severe"][m][1][0] for m in report.METHODS if m != "supervised"]
     assert heights[: len(ours)] == ours
     assert [h for h in heights[len(ours):] if np.isfinite(h)] == theirs
-    assert "Table III average" in [t.get_text() for t in ax.get_legend().get_texts()][1]
+    assert "Table III average" in [t.get_text() for t in fig.legends[0].get_texts()][1]
     assert report.layout_problems(fig) == []
     only = report.paper_comparison_figure(r["methods"], None).axes[0]
     assert len(only.patches) == len(ours)  # no paper bars without a known shift
@@ -67,7 +67,7 @@ def test_precision_recall_draws_every_method():
     curves = {m: (np.linspace(1, 0.1 * i, 30), np.linspace(0, 1, 30)) for i, m in enumerate(report.METHODS)}
     fig = report.precision_recall_figure(dict(reversed(list(curves.items()))))
     ax = fig.axes[0]
-    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels == [report.METHOD_NAMES[m] for m in report.METHODS]  # one curve each, paper order
     assert len(ax.lines) == len(report.METHODS)
     for line, m in zip(ax.lines, report.METHODS):

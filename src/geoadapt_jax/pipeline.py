@@ -691,12 +691,18 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     # precision-recall curves: {method: [(q_rows, db_rows, idx, dist)]}.
     top1: dict[str, list] = {}
     k_sgv = int(e["sgv_top_k"])
+    sgv_note = ""
     if e["sgv"] and "source_only" in emb:
         src = emb["source_only"]
         # SpectralGV's re-ranking: its iterations and feature normalisation, the GCC's d_thr and
         # correspondence count.
         sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e["sgv_num_iters"]),
                    num_corr=int(gcc_cfg.num_corr), normalize=e["sgv_normalize"])
+        sgv_note = (f" SGV: {sgv['num_iters']} power iterations, d_thr {sgv['d_thr']:g} m, the first "
+                    f"{sgv['num_corr']} points of the query matched to their nearest neighbours in the candidate's "
+                    f"local features, " + ("each feature channel L2-normalised over its cloud's points first "
+                                           "(SpectralGV)." if e["sgv_normalize"] == "channels" else
+                                           "features as given (no normalisation)."))
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
             desc = emb[name]["global"]
 
@@ -734,7 +740,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
 
     # Pseudo-label quality against ground truth: a diagnostic, reported only.
     stats = None
-    extras: dict = {"protocol": proto.describe(k_sgv), "shift": report.paper_shift(config.target)}
+    extras: dict = {"protocol": proto.describe(k_sgv) + sgv_note, "shift": report.paper_shift(config.target)}
     if labels is not None:
         # Ground truth read here only, after every training stage, for the report.
         train = target.subset("train")

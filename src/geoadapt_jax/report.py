@@ -410,11 +410,12 @@ def precision_recall_figure(curves: dict, *, title: str = "precision-recall"):
         p, r = (c.precision, c.recall) if hasattr(c, "precision") else c
         ax.plot(np.asarray(r), np.asarray(p), label=METHOD_NAMES.get(label, label), **_method_style(label))
     ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
+    ax.set_ylim(0, 1.03)
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
     ax.set_title(_wrap(title))
-    ax.legend(loc="lower left", fontsize=8)
+    # Below the axes: inside, it hides whichever curve runs under it.
+    fig.legend(loc="outside lower center", ncol=2, fontsize=8)
     return fig
 
 
@@ -493,10 +494,10 @@ def paper_comparison_figure(methods: dict, shift: str | None, *, target: str = "
     ax.set_xticks(x)
     ax.set_xticklabels([_wrap(METHOD_NAMES[m], 14) for m in names], fontsize=8)
     ax.set_ylabel("R@1 (%)")
-    ax.set_ylim(0, 110)
+    ax.set_ylim(0, 108)
     where = f"{shift} shift" if paper else "no paper numbers for this kind of target"
     ax.set_title(_wrap(f"R@1 on {target} beside the paper ({where})", 70))
-    ax.legend(fontsize=8, loc="upper left")
+    fig.legend(loc="outside lower center", ncol=2, fontsize=8)  # never over a bar
     return fig
 
 
