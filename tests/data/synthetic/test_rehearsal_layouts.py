@@ -53,7 +53,7 @@ def _sim_runs(name, runs, sensor, scans=SCANS):
 
 
 def _residual(world, run, xyz, surface_residual):
-    """[n] float64 metres from each world point to the nearest surface of the run (primitives, terrain)."""
+    """[n] float64 metres from each world point to the nearest surface of the run (primitives, its ground)."""
     prims, valid = world.primitives_for_run(run)
     keep = np.flatnonzero(valid)
     # Only primitives whose bounding sphere holds a point can have it on their surface.
@@ -62,7 +62,7 @@ def _residual(world, run, xyz, surface_residual):
     pi = np.fromiter((i for v in near for i in v), np.int64, count=len(pj))
     res = np.full(len(xyz), np.inf)
     np.minimum.at(res, pi, surface_residual(prims, keep[pj], xyz[pi]))
-    return np.minimum(res, np.abs(xyz[:, 2] - world.height(xyz[:, :2])))
+    return np.minimum(res, np.abs(xyz[:, 2] - world.terrain_for_run(run).height(xyz[:, :2])))
 
 
 def _landing(ds, world, run_of, poses, surface_residual, to_sim=np.eye(4)):

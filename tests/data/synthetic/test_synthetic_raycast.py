@@ -122,17 +122,19 @@ def test_published_fields_of_view():
 def test_culled_returns_are_exact(forest_world, tiny_sensor, tiny_config, key):
     """Culling may shorten the range (uncertain rays give no return) but never changes a return."""
     pose = make_runs(forest_world, 1, 40, 0, tiny_sensor)[0].poses[20]
-    caster, _ = _caster(forest_world, tiny_sensor, tiny_config)
+    # The forest's runs hold a dense ground layer (revisit changes, "seasons"): a buffer of 512.
+    config = dataclasses.replace(tiny_config, capacity=512)
+    caster, _ = _caster(forest_world, tiny_sensor, config)
     brute = caster.cast(pose, key, brute=True)
     culled = caster.cast(pose, key)
-    assert culled.candidates > tiny_config.capacity  # both culling stages are active
+    assert culled.candidates > config.capacity  # both culling stages are active
     assert not np.any(culled.valid & ~brute.valid)
     np.testing.assert_array_equal(culled.hit[culled.valid], brute.hit[culled.valid])
     np.testing.assert_allclose(culled.xyz[culled.valid], brute.xyz[culled.valid], atol=1e-5)
     assert culled.valid.sum() > 0.7 * brute.valid.sum()
     assert culled.valid.sum() + culled.uncertain >= brute.valid.sum()
     # Control: one primitive per sector loses most returns, and says so, but stays exact.
-    starved, _ = _caster(forest_world, tiny_sensor, dataclasses.replace(tiny_config, per_sector=1))
+    starved, _ = _caster(forest_world, tiny_sensor, dataclasses.replace(config, per_sector=1))
     low = starved.cast(pose, key)
     assert low.valid.sum() < 0.5 * brute.valid.sum() and low.overflow > 0 and low.uncertain > 0
     np.testing.assert_array_equal(low.hit[low.valid], brute.hit[low.valid])
