@@ -20,7 +20,10 @@ Models (`--models`; sizes, GCC and K from the experiment configs):
     depend on S). Its rows say so.
 
 Each (model, S) runs in its own process, so its peak RSS (ru_maxrss: everything the process held,
-data included) is its own; compilation is done before the timed run. Simulated data:
+data included) is its own; compilation is done before the timed run. Each row also gives the
+CPU seconds the timed part used (all threads) and the load average while it ran: on a machine
+shared with other jobs the wall time depends on their load, the CPU seconds much less, so
+pairs per CPU second is the rate an otherwise idle core would give. Simulated data:
 descriptors of places along 4 traversals of one route (each cloud's nearest descriptors are the
 same stretch of the route in every traversal, as in real revisits), features N(0, 1), points
 uniform in a 80 m box, 80-100% of each cloud's rows valid. The GCC parameters are random
@@ -102,6 +105,14 @@ def simulated_clouds(ids, n: int, c: int, seed: int = 0):
     return xyz, feat, np.arange(n)[None, :] < count[:, None]
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) this process has used, all its threads together."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _use_previous_settings():
     """The matching settings before this benchmark: the tournament over all rows, 4 MiB steps."""
     from geoadapt_jax.gcc import batched
@@ -140,17 +151,21 @@ def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = Fal
         xyz, feat, mask = simulated_clouds(np.arange(s), n, c)
         gen += time.perf_counter() - tg
         times: dict = {}
+        c1, load1 = _cpu_s(), os.getloadavg()[0]
         t1 = time.perf_counter()
         labels = pl.generate_pseudo_labels(desc, xyz, feat, mask, params, gcc_cfg, k=k, pair_chunk=chunk,
                                            progress=False, timings=times, workers=workers)
         wall = time.perf_counter() - t1
+        cpu = _cpu_s() - c1
         scored = s
         assert labels.betas.shape == (s, k)
     else:
         times = {}
+        c1, load1 = _cpu_s(), os.getloadavg()[0]
         t1 = time.perf_counter()
         idx, _ = pl.retrieve_topk(desc, k=k, chunk=1024)
         times["retrieval"] = time.perf_counter() - t1
+        c_ret = _cpu_s() - c1
         scored = min(s, int(real_anchors))
         rows = np.unique(np.linspace(0, s - 1, scored).astype(np.int64))
         scored = rows.size
@@ -160,9 +175,11 @@ def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = Fal
         xyz, feat, mask = simulated_clouds(needed, n, c)
         gen += time.perf_counter() - tg
         part: dict = {}
+        c2 = _cpu_s()
         beta = pl.score_candidates(params, gcc_cfg, xyz, feat, mask, pos[idx[rows]], chunk=chunk, progress=False,
                                    anchors=pos[rows], timings=part, workers=workers)
         scale = s / scored
+        cpu = c_ret + (_cpu_s() - c2) * scale
         times["gather"] = part["gather"] * scale
         times["gcc"] = part["gcc"] * scale
         t2 = time.perf_counter()
@@ -172,7 +189,8 @@ def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = Fal
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {"model": model, "clouds": s, "k": k, "points": n, "scored_anchors": scored, "previous": previous,
             "generate_s": gen, **{p: float(times.get(p, 0.0)) for p in ("retrieval", "gather", "gcc", "labelling")},
-            "wall_s": wall, "pairs_per_s": s * k / wall, "peak_rss_mib": peak,
+            "wall_s": wall, "pairs_per_s": s * k / wall, "peak_rss_mib": peak, "cpu_s": cpu,
+            "load": (load1 + os.getloadavg()[0]) / 2,
             "platform": jax.devices()[0].platform, "workers": workers or pl._default_workers(None)}
 
 
@@ -234,14 +252,15 @@ def summary_line(row, exponent) -> str:
 
 def table(rows) -> str:
     head = ("| model | points | S clouds | pairs | anchors scored | settings | retrieval s | gathering s | GCC s | "
-            "labelling s | wall s | pairs/s | peak RSS MiB |")
+            "labelling s | wall s | pairs/s | peak RSS MiB | CPU s | pairs per CPU s | load |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         note = "all" if r["scored_anchors"] == r["clouds"] else f"{r['scored_anchors']:,} (scaled)"
         lines.append(f"| {r['model']} | {r['points']:,} | {r['clouds']:,} | {r['clouds'] * r['k']:,} | {note} | "
                      f"{'previous' if r['previous'] else 'current'} | {r['retrieval']:.1f} | {r['gather']:.1f} | "
                      f"{r['gcc']:.1f} | {r['labelling']:.2f} | {r['wall_s']:.1f} | {r['pairs_per_s']:,.0f} | "
-                     f"{r['peak_rss_mib']:,.0f} |")
+                     f"{r['peak_rss_mib']:,.0f} | {r['cpu_s']:.0f} | {r['clouds'] * r['k'] / r['cpu_s']:,.0f} | "
+                     f"{r['load']:.1f} |")
     return "\n".join(lines)
 
 

@@ -190,3 +190,21 @@ def test_match_points_matches_against_the_first_rows_of_each_candidate():
     assert not np.array_equal(sub, full)  # control: fewer rows to match, other betas
     with pytest.raises(ValueError, match="match_points"):
         pl.score_candidates(params, cfg, xyz, feat, mask, idx, progress=False, match_points=0)
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 50])
+def test_masked_median_equals_numpy_median_of_the_valid_entries(k):
+    from geoadapt_jax.gcc import classifier
+
+    rng = np.random.default_rng(k)
+    x = rng.integers(-3, 4, size=(6, 9, k)).astype(np.float32) * 0.5  # ties
+    valid = rng.uniform(size=(6, 9, k)) > 0.3
+    valid[0, 0] = False  # no valid entry: 0
+    valid[0, 1] = True
+    got = np.asarray(jax.jit(classifier._masked_median)(jnp.asarray(x), jnp.asarray(valid)))
+    want = np.array([[np.median(x[i, j][valid[i, j]].astype(np.float64)) if valid[i, j].any() else 0.0
+                      for j in range(9)] for i in range(6)])
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    if k > 2:  # control: the mean of the valid entries is another statistic on these inputs
+        mean = np.where(valid.any(-1), (x * valid).sum(-1) / np.maximum(valid.sum(-1), 1), 0.0)
+        assert not np.allclose(got, mean)

@@ -214,7 +214,11 @@ def pair_likelihood(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config
 def _masked_median(x, valid):
     """Median over the last axis of x [..., K] restricted to valid [..., K] (0 when none valid)."""
     big = jnp.finfo(x.dtype).max
-    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
+    # The K // 2 + 1 smallest, ascending, hold both middle order statistics of any count of
+    # valid entries; XLA's TopK kernel finds them ~3x faster on CPU than a sort of all K
+    # (the same values: benchmarks/results/pseudo_label_scale.md).
+    neg, _ = jax.lax.top_k(-jnp.where(valid, x, big), x.shape[-1] // 2 + 1)
+    srt = -neg
     n = jnp.sum(valid, axis=-1)
     lo = jnp.maximum((n - 1) // 2, 0)
     hi = jnp.maximum(n // 2, 0)
