@@ -30,8 +30,8 @@ uniform in a 80 m box, 80-100% of each cloud's rows valid. The GCC parameters ar
 (`init_gcc`): the labels are meaningless, the work is the pipeline's.
 
 `--baseline S` also runs the demo model at S with the settings before this benchmark was written
-(tournament argmin, 4 MiB matching steps, one call at a time), right after the current settings
-at that size, as a same-run reference. `--per-query R` times the bare per-query GCC call
+(tournament argmin, 4 MiB matching steps, the context median by a full sort, one call at a
+time), right after the current settings at that size, as a same-run reference. `--per-query R` times the bare per-query GCC call
 (one query against 50 candidates at N = 256 points, num_corr 256, 10 iterations,
 `gcc_throughput.make_query_inputs`), current settings against the previous ones, interleaved,
 best of R rounds.
@@ -113,12 +113,25 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _sorted_median(x, valid):
+    """The anchor context's masked median as it was computed before: a full sort of the K values."""
+    import jax.numpy as jnp
+
+    big = jnp.finfo(x.dtype).max
+    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
+    n = jnp.sum(valid, axis=-1)
+    take = lambda i: jnp.take_along_axis(srt, i[..., None], axis=-1)[..., 0]  # noqa: E731
+    return jnp.where(n > 0, 0.5 * (take(jnp.maximum((n - 1) // 2, 0)) + take(jnp.maximum(n // 2, 0))), 0.0)
+
+
 def _use_previous_settings():
-    """The matching settings before this benchmark: the tournament over all rows, 4 MiB steps."""
-    from geoadapt_jax.gcc import batched
+    """The GCC as it ran before this benchmark: the matching's tournament over all rows in 4 MiB
+    steps and the context's median by a full sort (the same numbers, computed the old way)."""
+    from geoadapt_jax.gcc import batched, classifier
 
     batched._ARGMIN_BLOCK = 1
     batched._MATCH_BYTES = 4 << 20
+    classifier._masked_median = _sorted_median
 
 
 def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = False) -> dict:
