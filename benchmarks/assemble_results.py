@@ -6,8 +6,9 @@ it into benchmarks/results/<topic>.md; this joins them in a fixed order.
 
 import pathlib
 
-ORDER = ["voxel_pad", "data_loading", "synthetic", "train_throughput", "train_profile", "gcc_throughput", "gcc_floor",
-         "pseudo_labels", "pseudo_label_scale", "distributed", "index_latency", "demo", "rehearsal"]
+ORDER = ["voxel_pad", "data_loading", "synthetic", "revisit_changes", "train_throughput", "train_profile", "gcc_throughput", "gcc_floor",
+         "pseudo_labels", "pseudo_label_scale", "distributed", "index_latency", "demo", "kitti_bev",
+         "rehearsal"]
 HEADER = """# Benchmark results
 
 All numbers were measured on the project's 2-core CPU machine (no accelerator) unless a table
