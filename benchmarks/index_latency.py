@@ -1,4 +1,5 @@
-"""Loop-closure index latency: add and query (GCC verification of the top-k included) per scan.
+"""Loop-closure index latency: add and query (GCC verification of the top-k included) per scan,
+before and after the false-closure guards.
 
   .venv/bin/python benchmarks/index_latency.py [--sizes 100 1000 5000] [--queries 10] [--top-k 20]
 
@@ -7,6 +8,15 @@ initialised (latency does not depend on the weights); GCC: GCCConfig() defaults 
 correspondences). The index is filled to each size with copies of encoded random clouds
 (`_append`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
 L2 retrieval of the top-k without verification (numpy), to show what verification costs.
+
+Two settings of the same index, measured on the same stored scans:
+  before: `GuardConfig.off()`, no ICP (beta alone decides, what the index did before the guards);
+  after:  `GuardConfig()` (every guard on) with ICP, and the measuring floor at 0 so that every
+          one of the top-k candidates is refined and scored (the worst case: on real data only
+          the candidates at or above the beta threshold are, usually a few).
+add ms: storing one scan, with the odometry ICP to the previous scan in "after".
+decide ms: `decide` over the records of as many queries as the index holds (top-k records each,
+a run of true closures every 50 queries), the one host step that grows with the index.
 Peak memory: the process's maximum resident set size (ru_maxrss) after each size.
 """
 
@@ -22,7 +32,7 @@ import numpy as np
 from geoadapt_jax.checkpoints import Bundle
 from geoadapt_jax.data import PreprocessConfig
 from geoadapt_jax.gcc import GCCConfig, init_gcc
-from geoadapt_jax.index import LoopClosureIndex
+from geoadapt_jax.index import GuardConfig, LoopClosure, LoopClosureIndex, decide
 from geoadapt_jax.models import ModelConfig, init_model
 
 
@@ -41,6 +51,19 @@ def _ms(fn, reps):
     return 1e3 * (time.perf_counter() - t) / reps
 
 
+def _records(n_queries, top_k, rng):
+    """Records shaped like a stream's: top_k per query, every 50th query opening a 10-query run of
+    consistent closures (identity transforms on a straight odometry)."""
+    out = []
+    for q in range(n_queries):
+        for j in range(top_k):
+            true = (q % 50) < 10 and j == 0
+            c = max(0, q - 400) if true else int(rng.integers(0, max(q, 1)))
+            out.append(LoopClosure(q, c, 0.1 * q, 0.1 * c, np.eye(4), 0.99 if true else float(rng.uniform(0, 0.9)), 0.5, 40,
+                                   0.3, 5.0, 0.8, 0.2))
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
@@ -53,30 +76,51 @@ def main():
     b = Bundle(mc, pc, init_model(jax.random.key(0), mc), gc, init_gcc(jax.random.key(1), gc), {})
     rng = np.random.default_rng(0)
     scans = [_scan(rng) for _ in range(4)]
-    idx = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=2.0)
-    enc = [idx.encode(s, i) for i, s in enumerate(scans)]
-    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; {idx.bytes_per_scan:,} bytes a stored scan")
+    before = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=0.95, guards=GuardConfig.off())
+    after = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=0.95, guards=GuardConfig(), icp=True,
+                             measure_floor=0.0)
+    enc = [before.encode(s, i) for i, s in enumerate(scans)]
+    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; {before.bytes_per_scan:,} bytes a stored scan")
     rows = []
     for size in args.sizes:
-        while len(idx) < size:
-            k = min(512, size - len(idx))
-            e = enc[len(idx) % len(enc)]
-            idx._append(np.repeat(e[0][None], k, 0) + rng.normal(0, 1e-3, (k, e[0].shape[0])).astype(np.float32),
-                        np.repeat(e[1][None], k, 0), np.repeat(e[2][None], k, 0), np.repeat(e[3][None], k, 0),
-                        np.arange(len(idx), len(idx) + k, dtype=np.float64))
+        while len(before) < size:
+            k = min(512, size - len(before))
+            e = enc[len(before) % len(enc)]
+            arrays = (np.repeat(e[0][None], k, 0) + rng.normal(0, 1e-3, (k, e[0].shape[0])).astype(np.float32),
+                      np.repeat(e[1][None], k, 0), np.repeat(e[2][None], k, 0), np.repeat(e[3][None], k, 0),
+                      np.arange(len(before), len(before) + k, dtype=np.float64))
+            before._append(*arrays)
+            after._append(*arrays)
         q = scans[0]
-        encode_ms = _ms(lambda: idx.encode(q, 0), args.queries)
-        query_ms = _ms(lambda: idx.query(q), args.queries)
+        encode_ms = _ms(lambda: before.encode(q, 0), args.queries)
         desc = enc[0][0]
-        l2_ms = _ms(lambda: idx._retrieve(desc, None, args.top_k), args.queries * 10)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        rows.append((size, encode_ms, query_ms, l2_ms, query_ms - encode_ms - l2_ms, peak))
-        print(f"size {size}: add (encode) {encode_ms:.1f} ms, query {query_ms:.1f} ms, L2 top-{args.top_k} {l2_ms:.3f} ms, "
-              f"peak RSS {peak:.0f} MiB", flush=True)
-    print("\n| index size | add ms/scan | query ms/scan (incl. verification of top-%d) | brute-force L2 top-%d ms | verification ms (query - encode - L2) | query / L2 | peak RSS MiB |" % (args.top_k, args.top_k))
-    print("|---|---|---|---|---|---|---|")
-    for size, e, qm, l2, v, peak in rows:
-        print(f"| {size} | {e:.1f} | {qm:.1f} | {l2:.3f} | {v:.1f} | {qm / l2:.0f}x | {peak:.0f} |")
+        l2_ms = _ms(lambda: before._retrieve(desc, None, args.top_k), args.queries * 10)
+        recs = _records(size, args.top_k, rng)
+        odo = after.odometry
+        odo = odo._replace(ok=np.ones_like(odo.ok))
+        for name, idx in (("before", before), ("after", after)):
+            query_ms = _ms(lambda: idx.query(q), args.queries)
+            # add: the odometry step against the last stored scan (a copy of another cloud), then
+            # the row is dropped again so that every size is measured on the same stored scans.
+            e1 = enc[1]
+
+            def add_once():
+                idx._store_encoded(e1, float(idx._store.timestamps[len(idx) - 1]) + 0.1)
+                idx._store.size -= 1
+
+            add_ms = _ms(add_once, args.queries)
+            g = idx.guards
+            decide_ms = _ms(lambda: decide(recs, 0.95, g, odo if g.consistency else None), 2)
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            rows.append((size, name, encode_ms, query_ms, l2_ms, query_ms - encode_ms - l2_ms, add_ms, decide_ms, peak))
+            print(f"size {size} {name}: encode {encode_ms:.1f} ms, query {query_ms:.1f} ms, L2 top-{args.top_k} {l2_ms:.3f} ms, "
+                  f"add {add_ms:.1f} ms, decide {decide_ms:.1f} ms, peak RSS {peak:.0f} MiB", flush=True)
+    print(f"\n| index size | guards | encode ms/scan | query ms/scan (verification of top-{args.top_k}, and in 'after' ICP + "
+          f"fitness of all {args.top_k}) | brute-force L2 top-{args.top_k} ms | verification ms (query - encode - L2) | "
+          f"add ms/scan (after: + odometry ICP) | decide ms over {args.top_k} records x size | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for size, name, e, qm, l2, v, add, dec, peak in rows:
+        print(f"| {size} | {name} | {e:.1f} | {qm:.1f} | {l2:.3f} | {v:.1f} | {add:.1f} | {dec:.1f} | {peak:.0f} |")
 
 
 if __name__ == "__main__":

@@ -87,7 +87,8 @@ def test_growable_storage_and_bytes_per_scan(bundle_dir):
     b = load_bundle(bundle_dir)
     idx = index_lib.LoopClosureIndex(b, initial_capacity=2)
     n, c, d = b.model_cfg.num_points, b.model_cfg.local_dim, b.model_cfg.global_dim
-    assert idx.bytes_per_scan == 4 * d + n * (12 + 4 * c + 1) + 8
+    # descriptor, cloud, features, mask, timestamp, odometry step (4x4 float64), its flag, fitness and RMSE
+    assert idx.bytes_per_scan == 4 * d + n * (12 + 4 * c + 1) + 8 + 128 + 1 + 16
     k = 5
     rows = idx._append(np.arange(k * d, dtype=np.float32).reshape(k, d), np.zeros((k, n, 3), np.float32),
                        np.zeros((k, n, c), np.float32), np.ones((k, n), bool), np.arange(k))
@@ -97,35 +98,57 @@ def test_growable_storage_and_bytes_per_scan(bundle_dir):
 
 def test_save_load_round_trip(filled, scene, tmp_path):
     idx, scans = filled
-    idx._closures.append(index_lib.LoopClosure(8, 5, 100.0, 5.0, np.eye(4), 0.97, 0.3, 40, 1.5))
+    idx._records.append(index_lib.LoopClosure(8, 5, 100.0, 5.0, np.eye(4), 0.97, 0.3, 40, 1.5, 3.0, 0.8, 0.1))
     out = idx.save(tmp_path / "idx")
     idx.save(tmp_path / "idx")  # overwrite in place
     assert sorted(os.listdir(tmp_path)) == ["idx"], "temporary folders left behind"
     back = index_lib.LoopClosureIndex.load(out)
     np.testing.assert_array_equal(back.descriptors, idx.descriptors)
     np.testing.assert_array_equal(back.timestamps, idx.timestamps)
-    assert back.features == "fpfh" and back.top_k == 8 and back.icp
-    assert back.loop_closures()[0].candidate_id == 5
+    assert back.features == "fpfh" and back.top_k == 8 and back.icp and back.guards == idx.guards
+    r = back.records[-1]
+    assert len(back.records) == len(idx.records) and (r.query_id, r.candidate_id, r.beta, r.num_inliers) == (8, 5, 0.97, 40)
+    assert (r.inlier_spread, r.fitness, r.rmse) == (3.0, 0.8, 0.1)
+    np.testing.assert_array_equal(back.odometry.T_prev_this, idx.odometry.T_prev_this)
+    assert back.loop_closures(guards=index_lib.GuardConfig.off())[0].candidate_id == 5
     a, b = idx.query(scans[8], timestamp=100.0), back.query(scans[8], timestamp=100.0)
     assert [c.id for c in a] == [c.id for c in b]
     np.testing.assert_allclose([c.beta for c in a], [c.beta for c in b], rtol=1e-6)
-    idx._closures.clear()
+    idx._records.clear()
     with pytest.raises(FileNotFoundError, match="index.json"):
         index_lib.LoopClosureIndex.load(tmp_path)
 
 
 def test_add_and_query_records_closures(scene, bundle_dir):
     idx = index_lib.LoopClosureIndex(load_bundle(bundle_dir), time_window=30.0, top_k=8, beta_threshold=0.0,
-                                     features="fpfh")
+                                     features="fpfh", icp=True)
     scans = _scans(scene)
     for s, t in zip(scans, scene["times"]):
         new_id, cands = idx.add_and_query(s, t)
     assert new_id == 8 and len(cands) == 8
-    closures = idx.loop_closures()
+    assert len(idx.records) == 8 and {r.query_id for r in idx.records} == {8}
+    off = index_lib.GuardConfig.off()
+    closures = idx.loop_closures(guards=off)
     # Only the revisit has scans older than 30 s; best_only keeps its best candidate.
     assert len(closures) == 1 and closures[0].query_id == 8
-    assert len(idx.loop_closures(best_only=False)) == 8
-    assert idx.loop_closures(min_beta=1.0) == []
+    assert len(idx.loop_closures(best_only=False, guards=off)) == 8
+    assert idx.loop_closures(min_beta=1.0, guards=off) == []
+    # The route's own odometry: 7 chained steps (1 s apart) and the reference of the relative guards.
+    odo = idx.odometry
+    assert odo.ok.tolist() == [False] + [True] * 7 + [False]
+    ref = odo.reference()
+    assert 0.3 < ref[0] <= 1.0 and 0.0 < ref[1] < idx.icp_max_dist
+    p = scene["poses"]
+    gt = np.linalg.inv(p[:7]) @ p[1:8]
+    err = np.linalg.norm(odo.T_prev_this[1:8, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err.max() < 0.25, err  # against the scene's poses, which the index never saw
+    assert np.linalg.norm(gt[:, :3, 3], axis=1).min() > 1.0  # control: the steps are not trivial
+    # With the default guards the lone revisit has no neighbouring query to support it.
+    d = idx.decisions()
+    assert len(d) == 8 and not any(x.accepted for x in d) and all(x.failed for x in d)
+    true = next(x for x in d if x.closure.candidate_id == REVISIT_OF)
+    assert true.failed == ("support",) and "no neighbour closure within 3.0 s" in true.reason, true
+    assert idx.loop_closures() == []
 
 
 def test_write_g2o(tmp_path):
@@ -159,3 +182,26 @@ def test_bad_inputs(bundle_dir):
         index_lib.LoopClosureIndex(b, features="sift")
     with pytest.raises(TypeError, match="Bundle or a tuple"):
         index_lib.LoopClosureIndex({"params": 1})
+
+
+def test_measure_candidates_matches_the_one_pair_composition(filled):
+    """The index verifies on the GCC's fast path (gcc.verify with its inliers, the transform fitted
+    on them); the direct vmap of correspondences -> profile -> fit must give the same numbers,
+    padding slots included in the anchor context as invalid."""
+    import jax
+
+    idx, scans = filled
+    _, xyz, feat, mask = idx.encode(scans[8], 99)
+    s = idx._store
+    rows = np.array([0, 3, 5, 7, 5, 5])
+    valid = np.array([True, True, True, True, False, False])
+    args = (idx.gcc_params, xyz, feat, mask, s.xyz[rows], s.feat[rows], s.mask[rows], valid)
+    kw = dict(gcc_cfg=idx.gcc_cfg, reg_cfg=idx.registration)
+    fast = index_lib.measure_candidates(*args, **kw)
+    ref = jax.jit(index_lib._verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))(*args, **kw)
+    # float32 rounding differs between the two routes: a weight at the inlier threshold may flip.
+    for name, a, b, tol in zip(("beta", "sgv", "T", "inliers", "spread"), fast, ref, (1e-5, 1e-5, 2e-2, 1, 2e-2)):
+        np.testing.assert_allclose(np.asarray(a)[valid], np.asarray(b)[valid], atol=tol, err_msg=name)
+    assert np.asarray(fast[3])[valid].min() >= 3 and np.asarray(fast[4])[valid].max() > 0.5  # not a trivial case
+    beta4, _, _, _ = index_lib.verify_candidates(*args, **kw)
+    np.testing.assert_array_equal(np.asarray(beta4), np.asarray(fast[0]))

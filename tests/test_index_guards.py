@@ -35,7 +35,10 @@ def _odometry(noise=0.0, seed=0):
     t = np.concatenate([np.eye(4)[None], steps])
     ok = np.ones(len(POSES), bool)
     ok[0] = ok[100] = False  # the time gap between the passes is not chained
-    return Odometry(t, ok)
+    # Consecutive scans align with fitness 0.9 and RMSE 0.4 m: the reference of the relative guards.
+    quality = np.tile([0.9, 0.4], (len(POSES), 1))
+    quality[0] = quality[100] = np.nan
+    return Odometry(t, ok, quality)
 
 
 GOOD = dict(beta=0.99, sgv=0.5, num_inliers=60, l2=0.3, inlier_spread=6.0, fitness=0.85, rmse=0.2)
@@ -68,8 +71,23 @@ def test_support_rejects_an_isolated_false_closure_and_keeps_the_true_run():
     # Each true closure is supported by its neighbours within 3 s (up to 30 queries each side).
     assert min(d[(j, j - 80)].closure.support for j in range(110, 130)) >= 10
     # Control: without the support guard the false closure is accepted.
-    off = _by_pair(decide(recs, 0.95, GuardConfig(min_support=None), None))
+    off = _by_pair(decide(recs, 0.95, GuardConfig(min_support=None), _odometry()))
     assert off[(120, 90)].accepted
+
+
+def test_support_fraction_rejects_a_query_sliding_along_a_featureless_road():
+    """Queries 130-139 (x = 50..59) all match scan 40 (x = 40) with the identity, as on a road
+    that looks the same everywhere: each agrees with its immediate neighbours (1 m apart, inside
+    the tolerance) but not with the rest of the run. The true run keeps every neighbour."""
+    slide = [_rec(j, 40, np.eye(4)) for j in range(130, 140)]
+    recs = _true_run() + slide
+    odo = _odometry()
+    weak = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.0), odo))
+    assert all(weak[(j, 40)].accepted for j in range(131, 139))  # the failure mode, with the fraction off
+    strict = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.5), odo))
+    assert not any(strict[(j, 40)].accepted for j in range(130, 140))
+    assert all("50% needed" in strict[(j, 40)].reason for j in range(130, 140))
+    assert all(strict[(j, j - 80)].accepted for j in range(110, 130))
 
 
 def test_support_rejects_a_lone_query_and_needs_odometry_links():
@@ -79,7 +97,7 @@ def test_support_rejects_a_lone_query_and_needs_odometry_links():
     # Neighbours exist but the odometry does not link them (every step unchained).
     odo = _odometry()
     unchained = Odometry(odo.T_prev_this, np.zeros_like(odo.ok))
-    d = decide(_true_run(range(110, 113)), 0.95, GuardConfig(), unchained)
+    d = decide(_true_run(range(110, 113)), 0.95, GuardConfig(relative=False), unchained)
     assert not any(x.accepted for x in d) and all("none linked by odometry" in x.reason for x in d)
     with pytest.raises(ValueError, match="odometry"):
         decide(lone, 0.95, GuardConfig(), None)
@@ -117,6 +135,32 @@ def test_each_pair_guard_rejects_for_its_own_reason(guard, bad, off):
     assert ctrl[(120, 90)].accepted
 
 
+def test_fitness_and_rmse_are_relative_to_the_odometry():
+    """The same alignment (fitness 0.5, RMSE 0.45 m) is good on a sensor whose consecutive scans
+    align to 0.55 / 0.42 m and poor on one whose align to 0.9 / 0.3 m; relative=False reads the
+    thresholds as absolute numbers."""
+    recs = [_rec(120, 40, fitness=0.5, rmse=0.45)]
+    g = GuardConfig(min_support=None)  # min_fitness 0.8 x reference, max_rmse 1.1 x reference
+    odo = _odometry()
+
+    def with_ref(fit, rmse):
+        return odo._replace(quality=np.where(np.isnan(odo.quality), np.nan, [fit, rmse]))
+
+    assert odo.reference() == (0.9, 0.4)
+    assert decide(recs, 0.95, g, with_ref(0.55, 0.42))[0].accepted
+    d = decide(recs, 0.95, g, with_ref(0.9, 0.3))[0]
+    assert d.failed == ("fitness", "rmse") and "0.8 x odometry's 0.900" in d.reason and "0.330 m" in d.reason
+    absolute = GuardConfig(min_support=None, relative=False, min_fitness=0.45, max_rmse=0.5)
+    assert decide(recs, 0.95, absolute, with_ref(0.9, 0.3))[0].accepted
+    assert not decide(recs, 0.95, GuardConfig(min_support=None, relative=False, min_fitness=0.6, max_rmse=0.5),
+                      None)[0].accepted
+    # No odometry reference (no chained step): the relative guards cannot pass anything.
+    blank = odo._replace(quality=np.full_like(odo.quality, np.nan))
+    assert decide(recs, 0.95, g, blank)[0].failed == ("fitness", "rmse")
+    with pytest.raises(ValueError, match="odometry"):
+        decide(recs, 0.95, g, None)
+
+
 def test_ratio_test_rejects_an_ambiguous_query():
     # Query 120 matches its true place (scan 40) and, almost as well, a scan 5 s away in time.
     recs = _true_run() + [_rec(120, 90, FALSE_T, fitness=0.83)]
@@ -150,7 +194,7 @@ def test_guard_config_checks_and_off():
     assert not off.consistency and all(getattr(off, f) is None for f in ("min_fitness", "max_rmse", "min_inliers",
                                                                           "min_spread", "ratio"))
     recs = [_rec(120, 90, FALSE_T, fitness=0.0, num_inliers=0, inlier_spread=0.0, rmse=9.0)]
-    assert decide(recs, 0.95, off)[0].accepted
+    assert not off.needs_odometry and decide(recs, 0.95, off)[0].accepted
     assert decide(recs, 0.999, off) == []  # below the beta threshold: not a candidate at all
     with pytest.raises(ValueError, match="min_fitness 1.5"):
         GuardConfig(min_fitness=1.5)

@@ -295,15 +295,26 @@ def _guards_from_args(args):
         return GuardConfig.off()
     base = GuardConfig()
     wanted = {name: getattr(args, name) for name in ("min_fitness", "max_rmse", "min_inliers", "min_spread", "min_support",
-                                                     "support_window", "ratio") if getattr(args, name) is not _DEFAULT}
+                                                     "min_support_fraction", "support_window", "ratio")
+              if getattr(args, name) is not _DEFAULT}
+    if args.absolute:
+        wanted["relative"] = False
     return dataclasses.replace(base, **wanted)
 
 
-def _guards_text(g) -> str:
-    on = [f"{n} {getattr(g, n)}" for n in ("min_inliers", "min_spread", "min_fitness", "max_rmse", "ratio") if getattr(g, n) is not None]
+def _guards_text(g, reference=None) -> str:
+    on = [f"{n} {getattr(g, n)}" for n in ("min_inliers", "min_spread") if getattr(g, n) is not None]
+    rel = f" x odometry's {{:.3g}}" if g.relative else ""
+    ref = reference if reference is not None else (float("nan"), float("nan"))
+    if g.min_fitness is not None:
+        on.append(f"min_fitness {g.min_fitness}" + rel.format(ref[0]))
+    if g.max_rmse is not None:
+        on.append(f"max_rmse {g.max_rmse}" + (rel.format(ref[1]) + " m" if g.relative else " m"))
+    if g.ratio is not None:
+        on.append(f"ratio {g.ratio}")
     if g.consistency:
-        on.append(f"support >= {g.min_support} within {g.support_window} s ({g.support_t} m + {g.support_t_per_m} m/m, "
-                  f"{g.support_r_deg} deg)")
+        on.append(f"support >= {g.min_support} and >= {g.min_support_fraction:.0%} of linked neighbours within "
+                  f"{g.support_window} s ({g.support_t} m + {g.support_t_per_m} m/m, {g.support_r_deg} deg)")
     return ", ".join(on) if on else "none (beta alone)"
 
 
@@ -339,11 +350,13 @@ def cmd_index(args) -> int:
             c = d.closure
             _say(f"rejected closure {c.query_id} -> {c.candidate_id} (beta {c.beta:.3f}): {d.reason}")
     odo = idx.odometry
+    ref = odo.reference()
     _say(f"wrote {count} loop closures to {args.out} ({len(view)} scans, {idx.bytes_per_scan:,} bytes a stored scan; "
          f"{len(decisions)} candidates at beta >= {args.beta_threshold}, {len(rejected)} rejected by the guards"
-         + (f"; odometry chained {int(odo.ok.sum())} of {max(len(view) - 1, 0)} consecutive scans" if guards.consistency else "")
+         + (f"; odometry chained {int(odo.ok.sum())} of {max(len(view) - 1, 0)} consecutive scans, median fitness "
+            f"{ref[0]:.3f}, RMSE {ref[1]:.3f} m" if guards.needs_odometry else "")
          + f") [protocol: top-{args.top_k} by L2 excluding scans within {args.time_window} s, accepted at beta >= "
-         f"{args.beta_threshold} and guards: {_guards_text(guards)}; {args.features} local features"
+         f"{args.beta_threshold} and guards: {_guards_text(guards, ref)}; {args.features} local features"
          f"{', ICP' if args.icp else ''}; no ground truth used]")
     by_guard = {}
     for d in rejected:
@@ -359,16 +372,18 @@ def cmd_index(args) -> int:
 def _score_index(args, idx, view, closures, decisions) -> None:
     """Evaluation after every decision is made: the poses are read here and only here."""
     from geoadapt_jax import atomic
-    from geoadapt_jax.closure_eval import closure_errors, plot_pr_curves, pr_curve, revisit_queries, score_closures
+    from geoadapt_jax.closure_eval import (closure_errors, ground_truth_check, plot_pr_curves, pr_curve, revisit_queries,
+                                           score_closures)
     from geoadapt_jax.index import GUARD_NAMES, GuardConfig, best_per_query
 
     ds = _load_data(args, with_poses=True)
     if len(ds) != len(view) or not np.array_equal(ds.timestamps, view.timestamps):
         raise ValueError(f"{args.poses}: the labelled folder does not match the scans indexed ({len(ds)} vs {len(view)})")
     poses, ts = ds.poses, ds.timestamps
-    rev = revisit_queries(poses[:, :3, 3], ts, args.radius, args.time_window)
-    s = score_closures(closures, poses, ts, args.radius, args.time_window, revisits=rev)
-    gt = f"ground truth: {args.poses}"
+    hz = bool(args.horizontal)
+    rev = revisit_queries(poses[:, : 2 if hz else 3, 3], ts, args.radius, args.time_window)
+    s = score_closures(closures, poses, ts, args.radius, args.time_window, revisits=rev, horizontal=hz)
+    gt = f"ground truth: {args.poses}" + ("; distances in x, y only" if hz else "")
     _say(f"closures: {s['closures']}: {100 * s['precision']:.1f}% within {args.radius} m ({s['true']}), "
          f"{100 * s['frac_between']:.1f}% {args.radius}-20 m ({s['between']}), {100 * s['frac_false']:.1f}% beyond 20 m "
          f"({s['false']}) [protocol: best closure per scan, distance between the two scans' positions; {gt}]")
@@ -377,9 +392,27 @@ def _score_index(args, idx, view, closures, decisions) -> None:
     _say(f"true closures: translation error median {s['t_err_median']:.3f} m, p90 {s['t_err_p90']:.3f} m; rotation error "
          f"median {s['r_err_median']:.2f} deg, p90 {s['r_err_p90']:.2f} deg; {100 * s['frac_accurate']:.1f}% within 0.3 m "
          f"and 2 deg [protocol: against inv(P_query) P_candidate]")
+    pl = s["planar"]
+    _say(f"true closures, horizontal part (x, y, yaw): translation error median {pl['t_err_median']:.3f} m, p90 "
+         f"{pl['t_err_p90']:.3f} m; yaw error median {pl['r_err_median']:.2f} deg, p90 {pl['r_err_p90']:.2f} deg; "
+         f"{100 * pl['frac_accurate']:.1f}% within 0.3 m and 2 deg [protocol: height, roll and pitch left out]")
+    # Inaccurate true closures: is the estimate or the ground truth off? (Which puts the clouds on each other.)
+    dist_c, te_c, re_c = closure_errors(closures, poses, planar=True, horizontal=hz)
+    off = [c for c, d, te, re in zip(closures, dist_c, te_c, re_c) if d <= args.radius and (te > 0.3 or re > 2.0)]
+    check = None
+    if off:
+        st = idx._store
+        fe, fg = ground_truth_check(off, poses, lambda i: (st.xyz[i], st.mask[i]))
+        check = {"inaccurate": len(off), "estimate_fits_better": int(np.sum(fe > fg)),
+                 "fitness_estimate_median": float(np.median(fe)), "fitness_ground_truth_median": float(np.median(fg))}
+        _say(f"ground-truth check: of the {len(off)} true closures outside 0.3 m / 2 deg (horizontal part), "
+             f"{check['estimate_fits_better']} put the two clouds on each other better with the estimated transform than "
+             f"with the ground truth's (median fitness {check['fitness_estimate_median']:.3f} vs "
+             f"{check['fitness_ground_truth_median']:.3f}) [protocol: x, y, yaw of both transforms, clouds flattened, "
+             f"inliers within 0.3 m]")
     # What each guard did: the candidates it rejected, by ground-truth distance.
     per_guard = {}
-    dist, _, _ = closure_errors([d.closure for d in decisions], poses)
+    dist, _, _ = closure_errors([d.closure for d in decisions], poses, horizontal=hz)
     for g in GUARD_NAMES:
         hit = np.array([g in d.failed for d in decisions], bool)
         if hit.any():
@@ -388,19 +421,20 @@ def _score_index(args, idx, view, closures, decisions) -> None:
     if per_guard:
         _say("guards rejected (true within 3 m / false beyond 20 m): " + ", ".join(
             f"{g} {v['rejected']} ({v['true']}/{v['false']})" for g, v in per_guard.items()))
-    beta_only = score_closures(idx.loop_closures(guards=GuardConfig.off()), poses, ts, args.radius, args.time_window, revisits=rev)
+    beta_only = score_closures(idx.loop_closures(guards=GuardConfig.off()), poses, ts, args.radius, args.time_window,
+                               revisits=rev, horizontal=hz)
     _say(f"beta alone (no guards): {beta_only['closures']} closures, {beta_only['false']} beyond 20 m, recall "
          f"{100 * beta_only['recall']:.1f}%")
-    report = {"scores": s, "beta_only": beta_only, "per_guard": per_guard, "scans": len(view)}
+    report = {"scores": s, "beta_only": beta_only, "per_guard": per_guard, "scans": len(view), "ground_truth_check": check}
     if args.pr_curve:
         lo = idx.measure_floor
         grid = np.unique(np.concatenate([np.linspace(lo, 1.0, 11)[:-1], [idx.beta_threshold, 0.97, 0.99, 0.995, 0.999]]))
         grid = grid[(grid >= lo) & (grid < 1.0)]
         curves = {
             "beta + guards": pr_curve(lambda t: best_per_query([d.closure for d in idx.decisions(t) if d.accepted]), grid,
-                                      poses, ts, args.radius, args.time_window),
+                                      poses, ts, args.radius, args.time_window, horizontal=hz),
             "beta alone": pr_curve(lambda t: best_per_query([d.closure for d in idx.decisions(t, GuardConfig.off())]), grid,
-                                   poses, ts, args.radius, args.time_window),
+                                   poses, ts, args.radius, args.time_window, horizontal=hz),
         }
         plot_pr_curves(curves, args.pr_curve, title=f"{os.path.basename(os.path.normpath(args.data))}: closures over the beta threshold")
         report["pr_curve"] = curves
@@ -473,9 +507,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, help="g2o edge file")
     x.add_argument("--time-window", type=float, default=30.0)
     x.add_argument("--top-k", type=int, default=20)
-    x.add_argument("--beta-threshold", type=float, default=0.95)
+    x.add_argument("--beta-threshold", type=float, default=0.7,
+                   help="GCC beta a candidate needs before the guards check it (with --no-guards use 0.95)")
     x.add_argument("--features", choices=("model", "fpfh"), default="model")
-    x.add_argument("--icp", action="store_true", help="refine accepted transforms with ICP")
+    x.add_argument("--icp", action="store_true", help="refine the transforms of candidates at or above the measuring floor "
+                                                     "with ICP (the fitness and RMSE guards then measure the refined one)")
     x.add_argument("--sigma-t", type=float, default=0.2, help="metres, translation sigma of the g2o information")
     x.add_argument("--sigma-r", type=float, default=2.0, help="degrees, rotation sigma of the g2o information")
     x.add_argument("--save-index", default=None, help="also save the index to this folder")
@@ -490,6 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--min-spread", type=_opt_float, default=_DEFAULT, help="metres, the inliers' spread across the ground")
     g.add_argument("--min-support", type=_opt_int, default=_DEFAULT,
                    help="agreeing closures of neighbouring queries (0 or off: no consistency check)")
+    g.add_argument("--min-support-fraction", type=float, default=_DEFAULT,
+                   help="fraction of the neighbour closures linked by odometry that must agree")
+    g.add_argument("--absolute", action="store_true",
+                   help="read --min-fitness / --max-rmse as absolute numbers, not relative to the index's odometry")
     g.add_argument("--support-window", type=float, default=_DEFAULT, help="seconds, what a neighbouring query is")
     g.add_argument("--ratio", type=_opt_float, default=_DEFAULT, help="second-candidate ratio on ICP fitness (default off)")
     x.add_argument("--verbose", action="store_true", help="print every rejected closure with its reason")
@@ -497,6 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score the closures against these poses after they are decided (never read before): "
                         "precision, recall, transform errors")
     x.add_argument("--radius", type=float, default=3.0, help="metres, a true closure and the revisit radius (with --poses)")
+    x.add_argument("--horizontal", action="store_true",
+                   help="with --poses: distances between scans in x, y only (2.5D clouds such as BEV images, or a "
+                        "ground truth whose height drifts between visits)")
     x.add_argument("--pr-curve", default=None, help="PNG: precision-recall over the beta threshold (needs --poses)")
     x.add_argument("--eval-json", default=None, help="also write the --poses numbers (and curve) to this JSON file")
     x.set_defaults(fn=cmd_index)

@@ -2,8 +2,8 @@
 and accept a closure only when it passes the guards a pose-graph back-end needs.
 
     scan [n, 3|4] --bundle's preprocessing--> xyz [N, 3] + mask --model--> g [D], l [N, C]
-    add: store the scan; with the consistency guard on, also register it to the previous
-         stored scan by ICP (the index's own odometry, T_prev_this)
+    add: store the scan and register it to the previous stored scan by ICP (the index's own
+         odometry, T_prev_this, with the alignment's fitness and RMSE), unless no guard reads it
     query: L2 on g over the stored scans (excluding those within `time_window` seconds)
       -> top_k candidates -> one jitted, fixed-size call: GCC beta, SGV score, the relative
          transform T_query_candidate (weighted Kabsch on the GCC's inliers), the inlier count
@@ -17,7 +17,9 @@ A candidate becomes a loop closure when beta >= beta_threshold and it passes eve
 None):
 
   * ICP fitness >= min_fitness and inlier RMSE <= max_rmse (after refinement when icp=True;
-    of the GCC's own transform otherwise), at the distance icp_max_dist;
+    of the GCC's own transform otherwise), at the distance icp_max_dist, both relative to the
+    median fitness and RMSE of the index's own odometry by default (a closure must align
+    nearly as well as consecutive scans of the run do; what that is depends on the sensor);
   * at least min_inliers GCC correspondences support the transform, spread at least
     min_spread metres across the ground (`registration.inlier_spread`);
   * support: at least min_support closures of other queries within support_window seconds,
@@ -39,9 +41,9 @@ different sizes compiles each program once.
 
 Storage is host memory in growable arrays (capacity doubles when full, so appends are amortised
 O(1)). Per stored scan: D*4 (descriptor) + N*(3*4 + C*4 + 1) (xyz, local features, mask) + 8
-(timestamp) + 129 (odometry step, 4x4 float64, and its flag) bytes;
+(timestamp) + 145 (odometry step, 4x4 float64, its flag, its fitness and RMSE) bytes;
 `LoopClosureIndex.bytes_per_scan` gives the number for an index (the demo model, N = 1024,
-C = 16, D = 256: 80,009 bytes, so about 80 MB per thousand scans). The records add top_k
+C = 16, D = 256: 80,025 bytes, so about 80 MB per thousand scans). The records add top_k
 small rows per query.
 
 Local features: "model" uses the bundle's local decoder (what the GCC was trained on);
@@ -103,12 +105,22 @@ class GuardConfig:
     loop closure (see the module docstring). None switches a check off; `GuardConfig.off()`
     switches all of them off (beta alone decides).
 
-    min_fitness: fraction in [0, 1] of the candidate's points within icp_max_dist of a query
-      point after alignment (ICP's fitness).
-    max_rmse: metres, root-mean-square distance of those points.
+    min_fitness: ICP's fitness, the fraction of the candidate's points within icp_max_dist of a
+      query point after alignment; with ``relative``, as a fraction of the odometry's typical
+      fitness (below).
+    max_rmse: the root-mean-square distance of those points (metres); with ``relative``, as a
+      multiple of the odometry's typical RMSE.
+    relative: measure fitness and RMSE against the index's own odometry: the median fitness and
+      RMSE of its consecutive-scan registrations (no pose read). What a good alignment scores
+      depends on the sensor, the scene and the sampling (1,024 points of a KITTI BEV image align
+      to 0.92, of a VLP-16 forest scan to 0.51), so a closure is asked to align nearly as well as
+      consecutive scans of the same run do. False: the thresholds are absolute.
     min_inliers: GCC correspondences with non-zero weight in the transform's final fit.
     min_spread: metres, spread of those inliers across the ground (minor-axis std of x-y).
     min_support: agreeing closures of other queries needed (0 or None: no consistency check).
+    min_support_fraction: and at least this fraction of the neighbour closures linked to it by
+      odometry must agree (a true revisit's neighbours agree; a query sliding along a featureless
+      road matches neighbours whose candidates do not move with it).
     support_window: seconds; supporting queries lie within this time of the query, their
       candidates within twice this time of the candidate.
     support_t: metres, translation residual allowed around the loop query -> candidate ->
@@ -125,11 +137,13 @@ class GuardConfig:
       icp_max_dist).
     """
 
-    min_fitness: float | None = 0.5
-    max_rmse: float | None = 0.45
+    min_fitness: float | None = 0.8
+    max_rmse: float | None = 1.1
+    relative: bool = True
     min_inliers: int | None = 12
-    min_spread: float | None = 2.0
+    min_spread: float | None = 1.5
     min_support: int | None = 1
+    min_support_fraction: float = 0.3
     support_window: float = 3.0
     support_t: float = 1.0
     support_t_per_m: float = 0.03
@@ -143,7 +157,7 @@ class GuardConfig:
     def __post_init__(self):
         bad = []
         if self.min_fitness is not None and not 0.0 <= self.min_fitness <= 1.0:
-            bad.append(f"min_fitness {self.min_fitness} (expected within [0, 1])")
+            bad.append(f"min_fitness {self.min_fitness} (expected within [0, 1], relative or not)")
         if self.max_rmse is not None and not self.max_rmse > 0:
             bad.append(f"max_rmse {self.max_rmse} (expected > 0 m)")
         if self.min_inliers is not None and self.min_inliers < 0:
@@ -157,6 +171,8 @@ class GuardConfig:
         for name in ("support_window", "support_t", "support_r_deg", "odom_max_gap", "odom_coarse_dist"):
             if not getattr(self, name) > 0:
                 bad.append(f"{name} {getattr(self, name)} (expected > 0)")
+        if not 0.0 <= self.min_support_fraction <= 1.0:
+            bad.append(f"min_support_fraction {self.min_support_fraction} (expected within [0, 1])")
         if self.support_t_per_m < 0 or not 0.0 <= self.odom_min_fitness <= 1.0:
             bad.append(f"support_t_per_m {self.support_t_per_m} / odom_min_fitness {self.odom_min_fitness} "
                        "(expected >= 0 / within [0, 1])")
@@ -170,8 +186,13 @@ class GuardConfig:
 
     @property
     def consistency(self) -> bool:
-        """Whether the support check (and so the index's odometry) is on."""
+        """Whether the support check is on."""
         return bool(self.min_support)
+
+    @property
+    def needs_odometry(self) -> bool:
+        """Whether a decision reads the index's odometry (support, or relative fitness/RMSE)."""
+        return self.consistency or (self.relative and (self.min_fitness is not None or self.max_rmse is not None))
 
 
 class Candidate(NamedTuple):
@@ -244,10 +265,20 @@ class Odometry(NamedTuple):
     T_prev_this: [S, 4, 4] float64, pose of scan i in scan i-1's frame (row 0 unused).
     ok: [S] bool, whether step i links scan i to scan i-1 (False for scan 0, time gaps, failed
       registrations and scans stored without odometry).
+    quality: [S, 2] float64 or None: fitness and RMSE (metres) of step i's alignment at the
+      index's icp_max_dist (NaN where none was computed).
     """
 
     T_prev_this: np.ndarray
     ok: np.ndarray
+    quality: np.ndarray | None = None
+
+    def reference(self) -> tuple[float, float]:
+        """(median fitness, median RMSE) of the chained steps: what a good alignment scores on
+        this sensor and scene; (nan, nan) when no step has both."""
+        if self.quality is None:
+            return float("nan"), float("nan")
+        return _quality_reference(self.ok, self.quality)
 
     def chain(self):
         """Cumulative odometry -> (poses [S, 4, 4] in each chained segment's first frame,
@@ -266,6 +297,14 @@ class Odometry(NamedTuple):
         return poses, seg, path
 
 
+def _quality_reference(ok, quality) -> tuple[float, float]:
+    q = np.asarray(quality, np.float64)[np.asarray(ok, bool)]
+    q = q[np.isfinite(q).all(axis=1)]
+    if q.shape[0] == 0:
+        return float("nan"), float("nan")
+    return float(np.median(q[:, 0])), float(np.median(q[:, 1]))
+
+
 # ----------------------------------------------------------------------------- verification (jitted)
 def _verify_one(qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
     ca, cb, corr_mask, e, m = correspondences(qx, qf, qm, cx, cf, cm, gcc_cfg)
@@ -277,12 +316,34 @@ def _verify_one(qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
     return profile, sgv, t, n_in, inlier_spread(ca, w)
 
 
-def _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
+def _verify_reference(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
+    """The direct composition of the one-pair functions (correspondences -> profile -> fit) under
+    vmap: what `_verify` computes, kept as its test oracle."""
     one = functools.partial(_verify_one, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
     profile, sgv, t, n_in, spread = jax.vmap(one)(c_xyz, c_feat, c_mask)
     valid = None if c_valid is None else jnp.asarray(c_valid, bool)[None]
     beta = jax.nn.sigmoid(gcc_lib.candidate_logits(gcc_params, profile[None], sgv[None], gcc_cfg, valid))[0]
     return beta, sgv, t, n_in, spread
+
+
+def _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
+    # The GCC's own fast path (gcc.verify: the query's kept rows, lengths and feature matching
+    # are shared by all K candidates) returns the correspondences and their eigenvector; the
+    # transform is fitted on those, as `_verify_reference` does on its own.
+    v = gcc_lib.verify(q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, gcc_params, c_valid, config=gcc_cfg,
+                       with_inliers=True)
+    inl = v.inliers
+    qx = jnp.where(jnp.asarray(q_mask, bool)[:, None], jnp.asarray(q_xyz, jnp.float32), 0.0)
+    cx = jnp.where(jnp.asarray(c_mask, bool)[..., None], jnp.asarray(c_xyz, jnp.float32), 0.0)
+    ca = qx[inl.rows_query]  # [K, num_corr, 3]
+    cb = jnp.take_along_axis(cx, inl.rows_candidate[..., None], axis=1)
+
+    def fit(a, b, m, e):
+        t, w, n_in = fit_transform(a, b, m, e, reg_cfg)
+        return t, n_in, inlier_spread(a, w)
+
+    t, n_in, spread = jax.vmap(fit)(ca, cb, inl.mask, inl.weights)
+    return v.betas, v.scores, t, n_in, spread
 
 
 @functools.partial(jax.jit, static_argnames=("gcc_cfg", "reg_cfg"))
@@ -322,19 +383,32 @@ def _rot_deg(r):
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def pair_reasons(c: LoopClosure, guards: GuardConfig) -> list[tuple[str, str]]:
+def pair_reasons(c: LoopClosure, guards: GuardConfig, reference: tuple[float, float] = (1.0, 1.0)) -> list[tuple[str, str]]:
     """Per-pair guards failed by one record -> [(guard name, reason)] (empty: it passes them).
-    A guard whose measurement is missing (NaN) fails."""
+
+    reference: (fitness, RMSE) the relative thresholds multiply (`Odometry.reference`); ignored
+    when guards.relative is False. A guard whose measurement or reference is missing (NaN) fails.
+    """
     out = []
     if guards.min_inliers is not None and not c.num_inliers >= guards.min_inliers:
         out.append(("inliers", f"inliers {c.num_inliers} < {guards.min_inliers}"))
     if guards.min_spread is not None and not c.inlier_spread >= guards.min_spread:
         out.append(("spread", f"inlier spread {c.inlier_spread:.2f} m < {guards.min_spread} m"))
-    if guards.min_fitness is not None and not c.fitness >= guards.min_fitness:
-        out.append(("fitness", "icp fitness not measured" if np.isnan(c.fitness)
-                    else f"icp fitness {c.fitness:.3f} < {guards.min_fitness}"))
-    if guards.max_rmse is not None and not c.rmse <= guards.max_rmse:
-        out.append(("rmse", "icp rmse not measured" if np.isnan(c.rmse) else f"icp rmse {c.rmse:.3f} m > {guards.max_rmse} m"))
+    rf, rr = reference if guards.relative else (1.0, 1.0)
+    if guards.min_fitness is not None:
+        thr = guards.min_fitness * rf
+        of = f" ({guards.min_fitness} x odometry's {rf:.3f})" if guards.relative else ""
+        if np.isnan(c.fitness):
+            out.append(("fitness", "icp fitness not measured"))
+        elif not c.fitness >= thr:
+            out.append(("fitness", f"icp fitness {c.fitness:.3f} < {thr:.3f}{of}"))
+    if guards.max_rmse is not None:
+        thr = guards.max_rmse * rr
+        of = f" ({guards.max_rmse} x odometry's {rr:.3f} m)" if guards.relative else ""
+        if np.isnan(c.rmse):
+            out.append(("rmse", "icp rmse not measured"))
+        elif not c.rmse <= thr:
+            out.append(("rmse", f"icp rmse {c.rmse:.3f} m > {thr:.3f} m{of}"))
     return out
 
 
@@ -357,13 +431,15 @@ def _ratio_reasons(recs: Sequence[LoopClosure], cand: np.ndarray, keep: np.ndarr
 
 
 def _support(recs: Sequence[LoopClosure], keep: np.ndarray, odometry: Odometry, guards: GuardConfig):
-    """Agreeing neighbours of each kept record -> (support [R] int, detail [R] str)."""
+    """Agreeing neighbours of each kept record -> (support [R] int, linked [R] int: neighbours
+    linked by odometry, detail [R] str: why the record is not supported, "" when it is)."""
     n = len(recs)
     support = np.zeros(n, np.int64)
+    linked_out = np.zeros(n, np.int64)
     detail = [""] * n
     idx = np.flatnonzero(keep)
     if idx.size == 0:
-        return support, detail
+        return support, linked_out, detail
     poses, seg, path = odometry.chain()
     q = np.array([recs[i].query_id for i in idx])
     c = np.array([recs[i].candidate_id for i in idx])
@@ -407,16 +483,17 @@ def _support(recs: Sequence[LoopClosure], keep: np.ndarray, odometry: Odometry, 
     else:
         support_k = np.zeros(idx.size, np.int64)
     for k, i in enumerate(idx):
-        support[i] = support_k[k]
-        if support_k[k] < guards.min_support:
+        support[i], linked_out[i] = support_k[k], linked[k]
+        enough = support_k[k] >= guards.min_support and support_k[k] >= guards.min_support_fraction * linked[k]
+        if not enough:
             if near[k] == 0:
                 detail[i] = f"no neighbour closure within {guards.support_window} s"
             elif linked[k] == 0:
                 detail[i] = f"{near[k]} neighbour closure(s), none linked by odometry"
             else:
-                detail[i] = (f"{support_k[k]} of {linked[k]} neighbour closure(s) agree, {guards.min_support} needed "
-                             f"(closest {best[k, 0]:.2f} m / {best[k, 1]:.2f} deg)")
-    return support, detail
+                detail[i] = (f"{support_k[k]} of {linked[k]} neighbour closure(s) agree, at least {guards.min_support} and "
+                             f"{guards.min_support_fraction:.0%} needed (closest {best[k, 0]:.2f} m / {best[k, 1]:.2f} deg)")
+    return support, linked_out, detail
 
 
 def decide(records: Sequence[LoopClosure], beta_threshold: float, guards: GuardConfig, odometry: Odometry | None = None,
@@ -428,15 +505,20 @@ def decide(records: Sequence[LoopClosure], beta_threshold: float, guards: GuardC
       beta_threshold: a record below it is not a candidate closure and gets no Decision.
       guards: GuardConfig. Support is counted among the records that pass beta and the
         per-pair guards (fitness, RMSE, inliers, spread, ratio).
-      odometry: the index's Odometry, required when guards.min_support is set.
+      odometry: the index's Odometry, required when guards.needs_odometry (support, or fitness
+        and RMSE relative to the odometry's).
       time_window: seconds, what "another place" means for the ratio test.
 
     Returns:
       one Decision per record with beta >= beta_threshold, in record order.
     """
     recs = list(records)
+    if guards.needs_odometry and odometry is None:
+        raise ValueError("decide: these guards read the index's odometry (support, relative fitness/RMSE); pass it, "
+                         "or use GuardConfig(min_support=None, relative=False)")
+    ref = odometry.reference() if odometry is not None else (float("nan"), float("nan"))
     cand = np.array([r.beta >= beta_threshold for r in recs], bool)
-    failed = [pair_reasons(r, guards) if cand[i] else [] for i, r in enumerate(recs)]
+    failed = [pair_reasons(r, guards, ref) if cand[i] else [] for i, r in enumerate(recs)]
     keep = cand & np.array([not x for x in failed], bool)
     if guards.ratio is not None:
         for i, why in _ratio_reasons(recs, cand, keep, guards.ratio, time_window).items():
@@ -444,9 +526,7 @@ def decide(records: Sequence[LoopClosure], beta_threshold: float, guards: GuardC
             keep[i] = False
     support = np.zeros(len(recs), np.int64)
     if guards.consistency:
-        if odometry is None:
-            raise ValueError("decide: the support guard needs the index's odometry (or GuardConfig.min_support=None)")
-        support, detail = _support(recs, keep, odometry, guards)
+        support, _, detail = _support(recs, keep, odometry, guards)
         for i in np.flatnonzero(keep):
             if detail[i]:
                 failed[i].append(("support", f"support: {detail[i]}"))
@@ -468,7 +548,7 @@ def best_per_query(closures: Sequence[LoopClosure]) -> list[LoopClosure]:
 class _Store:
     """Growable host arrays (capacity doubles when full)."""
 
-    _FIELDS = ("desc", "xyz", "feat", "mask", "timestamps", "odom", "odom_ok")
+    _FIELDS = ("desc", "xyz", "feat", "mask", "timestamps", "odom", "odom_ok", "odom_q")
 
     def __init__(self, n: int, c: int, d: int, capacity: int = 64):
         self.size = 0
@@ -480,6 +560,7 @@ class _Store:
         self.timestamps = np.zeros((cap,), np.float64)
         self.odom = np.tile(np.eye(4), (cap, 1, 1))
         self.odom_ok = np.zeros((cap,), bool)
+        self.odom_q = np.full((cap, 2), np.nan)
 
     @property
     def capacity(self) -> int:
@@ -495,7 +576,7 @@ class _Store:
             new[: self.size] = old[: self.size]
             setattr(self, name, new)
 
-    def append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None) -> np.ndarray:
+    def append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None, odom_q=None) -> np.ndarray:
         k = np.asarray(desc).shape[0]
         if self.size + k > self.capacity:
             self._grow(self.size + k)
@@ -503,6 +584,7 @@ class _Store:
         self.desc[s], self.xyz[s], self.feat[s], self.mask[s], self.timestamps[s] = desc, xyz, feat, mask, timestamps
         self.odom[s] = np.eye(4) if odom is None else odom
         self.odom_ok[s] = False if odom_ok is None else odom_ok
+        self.odom_q[s] = np.nan if odom_q is None else odom_q
         ids = np.arange(self.size, self.size + k)
         self.size += k
         return ids
@@ -533,7 +615,10 @@ class LoopClosureIndex:
       time_window: seconds; stored scans within this time of the query are never candidates
         (they are the same place because the robot has not moved far yet).
       top_k: candidates retrieved by L2 and verified per query (fixed: one compilation).
-      beta_threshold: a candidate needs beta >= threshold (and the guards) to be a closure.
+      beta_threshold: a candidate needs beta >= threshold (and the guards) to be a closure. With
+        the guards on, beta picks the candidates worth checking and the guards decide; 0.7 is
+        where they keep every measured run free of false closures (docs/own_data.md). With
+        `GuardConfig.off()` beta alone decides: use 0.95 (the paper's positive threshold).
       features: "model" (the bundle's local features) or "fpfh" (host FPFH, no training needed).
       fpfh_radius: metres (default 12 voxels of the preprocessing).
       gcc: optional (GCCConfig, params) replacing the bundle's classifier.
@@ -550,7 +635,7 @@ class LoopClosureIndex:
       initial_capacity: rows allocated before the first doubling.
     """
 
-    def __init__(self, model, time_window: float = 30.0, top_k: int = 20, beta_threshold: float = 0.95, *,
+    def __init__(self, model, time_window: float = 30.0, top_k: int = 20, beta_threshold: float = 0.7, *,
                  features: str = "model", fpfh_radius: float | None = None, gcc=None,
                  registration: RegistrationConfig = RegistrationConfig(), icp: bool = False,
                  icp_max_dist: float | None = None, guards: GuardConfig = GuardConfig(),
@@ -605,7 +690,7 @@ class LoopClosureIndex:
     def odometry(self) -> Odometry:
         """The index's odometry over the stored scans (copies)."""
         n = len(self)
-        return Odometry(self._store.odom[:n].copy(), self._store.odom_ok[:n].copy())
+        return Odometry(self._store.odom[:n].copy(), self._store.odom_ok[:n].copy(), self._store.odom_q[:n].copy())
 
     @property
     def records(self) -> list[LoopClosure]:
@@ -628,31 +713,36 @@ class LoopClosureIndex:
             feat = fpfh_features(xyz, mask, self.fpfh_radius)
         return np.asarray(out["global"][0]), xyz, feat, mask
 
-    def _odometry_step(self, xyz, mask, timestamp) -> tuple[np.ndarray, bool]:
-        """ICP of a new scan onto the last stored one -> (T_prev_this [4, 4] float64, chained?).
+    def _odometry_step(self, xyz, mask, timestamp) -> tuple[np.ndarray, bool, np.ndarray]:
+        """ICP of a new scan onto the last stored one -> (T_prev_this [4, 4] float64, chained?,
+        [fitness, RMSE] of the alignment at icp_max_dist).
 
         Started from the previous step (constant velocity) when that one chained, else from the
         identity; a coarse round at odom_coarse_dist, then one at icp_max_dist."""
         s, g = self._store, self.guards
         n = s.size
         if n == 0 or not 0.0 < float(timestamp) - s.timestamps[n - 1] <= g.odom_max_gap:
-            return np.eye(4), False
+            return np.eye(4), False, np.full(2, np.nan)
         prev_xyz, prev_mask = s.xyz[n - 1], s.mask[n - 1]
         t0 = s.odom[n - 1] if s.odom_ok[n - 1] else np.eye(4)
         t = refine_icp(t0, prev_xyz, prev_mask, xyz, mask, g.odom_coarse_dist)
         t = refine_icp(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
-        fit, _ = alignment_quality(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
-        return t, bool(fit >= g.odom_min_fitness)
+        fit, rmse = alignment_quality(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
+        return t, bool(fit >= g.odom_min_fitness), np.array([fit, rmse])
 
-    def _append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None) -> np.ndarray:
+    def _append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None, odom_q=None) -> np.ndarray:
         """Store already-encoded rows ([k, D], [k, N, 3], [k, N, C], [k, N], [k]; optional odometry
-        [k, 4, 4] and [k] bool, else unchained); returns ids."""
-        return self._store.append(desc, xyz, feat, mask, np.asarray(timestamps, np.float64), odom, odom_ok)
+        [k, 4, 4], [k] bool and [k, 2] quality, else unchained); returns ids."""
+        return self._store.append(desc, xyz, feat, mask, np.asarray(timestamps, np.float64), odom, odom_ok, odom_q)
 
     def _store_encoded(self, enc, timestamp: float) -> int:
         desc, xyz, feat, mask = enc
-        odom, ok = self._odometry_step(xyz, mask, timestamp) if self.guards.consistency else (np.eye(4), False)
-        return int(self._append(desc[None], xyz[None], feat[None], mask[None], [float(timestamp)], odom[None], [ok])[0])
+        if self.guards.needs_odometry:
+            odom, ok, q = self._odometry_step(xyz, mask, timestamp)
+        else:
+            odom, ok, q = np.eye(4), False, np.full(2, np.nan)
+        return int(self._append(desc[None], xyz[None], feat[None], mask[None], [float(timestamp)], odom[None], [ok],
+                                q[None])[0])
 
     def add(self, scan, timestamp: float) -> int:
         """Preprocess, embed and store one scan ([n, 3|4] float, sensor frame); returns its id."""
@@ -688,6 +778,7 @@ class LoopClosureIndex:
             np.arange(rows.size) < ids.size, gcc_cfg=self.gcc_cfg, reg_cfg=self.registration,
         )
         beta, sgv, t, n_in, spread = (np.asarray(x) for x in (beta, sgv, t, n_in, spread))
+        ref = _quality_reference(s.odom_ok[: len(self)], s.odom_q[: len(self)]) if self.guards.relative else (1.0, 1.0)
         out = []
         for j, cid in enumerate(ids):
             tj = t[j].astype(np.float64)
@@ -698,7 +789,7 @@ class LoopClosureIndex:
                 fit, rmse = alignment_quality(tj, xyz, mask, s.xyz[cid], s.mask[cid], self.icp_max_dist)
             c = Candidate(int(cid), float(s.timestamps[cid]), float(l2[j]), float(beta[j]), float(sgv[j]), tj,
                           int(n_in[j]), float(spread[j]), fit, rmse)
-            why = [w for _, w in pair_reasons(_record(-1, 0.0, c), self.guards)] if c.beta >= self.beta_threshold else [
+            why = [w for _, w in pair_reasons(_record(-1, 0.0, c), self.guards, ref)] if c.beta >= self.beta_threshold else [
                 f"beta {c.beta:.3f} < {self.beta_threshold}"]
             out.append(c._replace(reason="; ".join(why)))
         out.sort(key=lambda c: (-c.beta, -c.sgv, c.l2))
@@ -778,7 +869,7 @@ class LoopClosureIndex:
             cl = self._records
             with atomic.open_for_write(os.path.join(tmp, "arrays.npz")) as f:
                 np.savez(f, desc=s.desc[:n], xyz=s.xyz[:n], feat=s.feat[:n], mask=s.mask[:n],
-                         timestamps=s.timestamps[:n], odom=s.odom[:n], odom_ok=s.odom_ok[:n],
+                         timestamps=s.timestamps[:n], odom=s.odom[:n], odom_ok=s.odom_ok[:n], odom_q=s.odom_q[:n],
                          closure_ids=np.array([[c.query_id, c.candidate_id] for c in cl], np.int64).reshape(-1, 2),
                          closure_times=np.array([[c.query_timestamp, c.candidate_timestamp] for c in cl], np.float64).reshape(-1, 2),
                          closure_T=np.array([c.T_query_candidate for c in cl], np.float64).reshape(-1, 4, 4),
@@ -846,7 +937,8 @@ class LoopClosureIndex:
                                  f"(N={bundle.model_cfg.num_points}, features {idx.features})")
             has_odom = "odom" in z.files
             idx._append(z["desc"], z["xyz"], z["feat"], z["mask"], z["timestamps"],
-                        z["odom"] if has_odom else None, z["odom_ok"] if has_odom else None)
+                        z["odom"] if has_odom else None, z["odom_ok"] if has_odom else None,
+                        z["odom_q"] if "odom_q" in z.files else None)
             quality = z["closure_quality"] if "closure_quality" in z.files else np.full((len(z["closure_ids"]), 3), np.nan)
             for (q, c), (tq, tc), t, (b, sg, ni, l2), qual in zip(z["closure_ids"], z["closure_times"], z["closure_T"],
                                                                    z["closure_scores"], quality):
