@@ -9,8 +9,11 @@ correspondences). The index is filled to each size with copies of encoded random
 (`_append`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
 L2 retrieval of the top-k without verification (numpy), to show what verification costs.
 
-Two settings of the same index, measured on the same stored scans:
-  before: `GuardConfig.off()`, no ICP (beta alone decides, what the index did before the guards);
+Three settings of the same index, measured on the same stored scans:
+  previous path: as "before", with the verification the index ran before the guards (the direct
+          vmap of the one-pair GCC functions, `index._verify_reference`);
+  before: `GuardConfig.off()`, no ICP (beta alone decides, what the index did before the guards),
+          on the GCC's shared-query fast path (`gcc.verify`) the index uses now;
   after:  `GuardConfig()` (every guard on) with ICP, and the measuring floor at 0 so that every
           one of the top-k candidates is refined and scored (the worst case: on real data only
           the candidates at or above the beta threshold are, usually a few).
@@ -23,6 +26,7 @@ Peak memory: the process's maximum resident set size (ru_maxrss) after each size
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import time
 
@@ -32,6 +36,7 @@ import numpy as np
 from geoadapt_jax.checkpoints import Bundle
 from geoadapt_jax.data import PreprocessConfig
 from geoadapt_jax.gcc import GCCConfig, init_gcc
+from geoadapt_jax import index as index_lib
 from geoadapt_jax.index import GuardConfig, LoopClosure, LoopClosureIndex, decide
 from geoadapt_jax.models import ModelConfig, init_model
 
@@ -49,6 +54,17 @@ def _ms(fn, reps):
     for _ in range(reps):
         fn()
     return 1e3 * (time.perf_counter() - t) / reps
+
+
+@contextlib.contextmanager
+def _previous_path():
+    ref = jax.jit(index_lib._verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))
+    fast = index_lib.measure_candidates
+    index_lib.measure_candidates = lambda *a, gcc_cfg, reg_cfg: ref(*a, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
+    try:
+        yield
+    finally:
+        index_lib.measure_candidates = fast
 
 
 def _records(n_queries, top_k, rng):
@@ -76,6 +92,7 @@ def main():
     b = Bundle(mc, pc, init_model(jax.random.key(0), mc), gc, init_gcc(jax.random.key(1), gc), {})
     rng = np.random.default_rng(0)
     scans = [_scan(rng) for _ in range(4)]
+    previous = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=0.95, guards=GuardConfig.off())
     before = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=0.95, guards=GuardConfig.off())
     after = LoopClosureIndex(b, time_window=0.0, top_k=args.top_k, beta_threshold=0.95, guards=GuardConfig(), icp=True,
                              measure_floor=0.0)
@@ -89,8 +106,8 @@ def main():
             arrays = (np.repeat(e[0][None], k, 0) + rng.normal(0, 1e-3, (k, e[0].shape[0])).astype(np.float32),
                       np.repeat(e[1][None], k, 0), np.repeat(e[2][None], k, 0), np.repeat(e[3][None], k, 0),
                       np.arange(len(before), len(before) + k, dtype=np.float64))
-            before._append(*arrays)
-            after._append(*arrays)
+            for idx in (previous, before, after):
+                idx._append(*arrays)
         q = scans[0]
         encode_ms = _ms(lambda: before.encode(q, 0), args.queries)
         desc = enc[0][0]
@@ -98,8 +115,14 @@ def main():
         recs = _records(size, args.top_k, rng)
         odo = after.odometry
         odo = odo._replace(ok=np.ones_like(odo.ok))
-        for name, idx in (("before", before), ("after", after)):
-            query_ms = _ms(lambda: idx.query(q), args.queries)
+        for name, idx in (("previous path", previous), ("before", before), ("after", after)):
+            if name == "previous path":
+                # The verification as it was before the guards: the direct vmap of the one-pair
+                # functions, not the GCC's shared-query fast path.
+                with _previous_path():
+                    query_ms = _ms(lambda: idx.query(q), args.queries)
+            else:
+                query_ms = _ms(lambda: idx.query(q), args.queries)
             # add: the odometry step against the last stored scan (a copy of another cloud), then
             # the row is dropped again so that every size is measured on the same stored scans.
             e1 = enc[1]

@@ -267,3 +267,19 @@ def test_alignment_quality_matches_brute_force():
     wrong, _ = alignment_quality(np.eye(4), a, ma, b, mb, 0.7)
     assert good > 0.75 and wrong < 0.3  # the control: a wrong transform aligns few points
     assert alignment_quality(t, a, np.zeros(300, bool), b, mb, 0.7)[0] == 0.0
+
+
+def test_the_index_module_cannot_reach_ground_truth():
+    """Structurally: index.py imports neither the scoring module nor any dataset loader, and
+    `decide` takes no pose argument; poses meet closures only in closure_eval."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(index_lib))
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | {
+        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert "geoadapt_jax.closure_eval" not in imported
+    assert not any(m and (m.startswith("geoadapt_jax.data.adapters") or m.startswith("geoadapt_jax.data.dataset")
+                          or m == "geoadapt_jax.data") for m in imported), imported
+    assert "geoadapt_jax.data.preprocess" in imported  # the control: the walk does see its imports
+    assert not any("pose" in p for p in inspect.signature(decide).parameters)

@@ -436,7 +436,8 @@ def _score_index(args, idx, view, closures, decisions) -> None:
             "beta alone": pr_curve(lambda t: best_per_query([d.closure for d in idx.decisions(t, GuardConfig.off())]), grid,
                                    poses, ts, args.radius, args.time_window, horizontal=hz),
         }
-        plot_pr_curves(curves, args.pr_curve, title=f"{os.path.basename(os.path.normpath(args.data))}: closures over the beta threshold")
+        plot_pr_curves(curves, args.pr_curve, mark=idx.beta_threshold,
+                       title=f"{os.path.basename(os.path.normpath(args.data))}: closures over the beta threshold")
         report["pr_curve"] = curves
         _say(f"wrote precision-recall curve {args.pr_curve} ({grid.size} thresholds from {lo:.2f}; beta + guards and beta alone)")
     if args.eval_json:

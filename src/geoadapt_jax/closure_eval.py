@@ -199,9 +199,9 @@ def pr_curve(closures_at: Callable[[float], Sequence], thresholds, poses, timest
     return out
 
 
-def plot_pr_curves(curves: dict[str, list[dict]], path, title: str = "") -> str:
-    """Write precision-recall curves (one line per name, points labelled by threshold) as a PNG,
-    atomically; returns the path."""
+def plot_pr_curves(curves: dict[str, list[dict]], path, title: str = "", mark: float | None = None) -> str:
+    """Write precision-recall curves (one line per name, the end points labelled by threshold, the
+    point at threshold ``mark`` circled) as a PNG, atomically; returns the path."""
     import io as _io
 
     import matplotlib
@@ -212,14 +212,17 @@ def plot_pr_curves(curves: dict[str, list[dict]], path, title: str = "") -> str:
     from geoadapt_jax import atomic
 
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
-    for name, rows in curves.items():
+    for k, (name, rows) in enumerate(curves.items()):
         r = np.array([x["recall"] for x in rows], float)
         pr = np.array([x["precision"] for x in rows], float)
         ok = np.isfinite(r) & np.isfinite(pr)
-        ax.plot(100 * r[ok], 100 * pr[ok], marker="o", ms=3, label=name)
+        ax.plot(100 * r[ok], 100 * pr[ok], marker="o", ms=3, label=name, color=f"C{k}")
         for x, y, row in zip(100 * r[ok], 100 * pr[ok], [rows[i] for i in np.flatnonzero(ok)]):
             if row is rows[0] or row is rows[-1]:
                 ax.annotate(f"{row['threshold']:.3g}", (x, y), fontsize=7, textcoords="offset points", xytext=(3, 3))
+            if mark is not None and abs(row["threshold"] - mark) < 1e-9:
+                ax.plot([x], [y], "o", ms=9, mfc="none", mec="k")
+                ax.annotate(f"beta {mark:g}", (x, y), fontsize=7, textcoords="offset points", xytext=(-10, -12))
     ax.set_xlabel("recall of revisit queries (%)")
     ax.set_ylabel("precision: closures within 3 m (%)")
     ax.set_xlim(0, 100)
