@@ -2,14 +2,14 @@
 
 Usage:
   .venv/bin/python examples/loop_closure_g2o.py --checkpoint BUNDLE --data DIR --out loops.g2o \
-      [--time-window 30] [--top-k 20] [--beta-threshold 0.95] [--features model|fpfh] [--icp]
+      [--time-window 30] [--top-k 20] [--beta-threshold 0.7] [--features model|fpfh] [--icp]
 
 BUNDLE is a model bundle (geoadapt_jax.checkpoints.save_bundle, W/bundle of `geoadapt adapt`)
 or a training workdir. DIR is a folder of .bin/.pcd/.ply/.npy scans whose file names are times
 (or pass --times FILE). Each scan is preprocessed with the bundle's settings, embedded, checked
 against every stored scan older than --time-window seconds (top-k by descriptor distance,
-verified by the GCC), and then stored. Accepted loop closures (beta >= threshold, the best one
-per scan) are written one per line:
+verified by the GCC), and then stored. Accepted loop closures (beta >= threshold and the index's
+default guards, index.GuardConfig; the best one per scan) are written one per line:
 
   EDGE_SE3:QUAT id_query id_candidate x y z qx qy qz qw  <21 upper-triangle information entries>
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--time-window", type=float, default=30.0)
     p.add_argument("--top-k", type=int, default=20)
-    p.add_argument("--beta-threshold", type=float, default=0.95)
+    p.add_argument("--beta-threshold", type=float, default=0.7)
     p.add_argument("--features", choices=("model", "fpfh"), default="model")
     p.add_argument("--icp", action="store_true")
     args = p.parse_args(argv)
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     closures = index.loop_closures(best_only=True)
     n = write_g2o(args.out, closures)
     print(f"{n} loop closures from {len(scans)} scans -> {args.out} [protocol: top-{args.top_k} by L2, scans within "
-          f"{args.time_window} s excluded, accepted at beta >= {args.beta_threshold}]")
+          f"{args.time_window} s excluded, accepted at beta >= {args.beta_threshold} and the default guards]")
     return 0
 
 
