@@ -36,7 +36,7 @@ else
   MODE=device
   GCC_SIZES=128,256,512,1024,4096; TRAIN_POINTS=4096; TRAIN_STEPS=3; CLOUDS=40000
   STAGES_CFG=benchmarks/device_check_config.py
-  LIMITS=(tests:120 gcc:75 train:60 pseudo:150 stages:75)  # 480 s in all
+  LIMITS=(tests:90 gcc:75 train:60 pseudo:135 stages:120)  # 480 s in all
 fi
 if [[ $MODE == cpu ]]; then  # the CPU runs the whole suite elsewhere (make test): a few files here
   TESTS=${DEVICE_CHECK_TESTS:-tests/test_pseudo_labels.py tests/test_pseudo_label_scale.py}
