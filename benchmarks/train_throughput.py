@@ -33,8 +33,6 @@ def _measure(points: int, tuples: int, steps: int, impl: str) -> dict:
     import resource
 
     import jax
-    import jax.numpy as jnp
-    import numpy as np
     import optax
 
     if impl == "reference":
@@ -42,19 +40,11 @@ def _measure(points: int, tuples: int, steps: int, impl: str) -> dict:
     from geoadapt_jax.models import ModelConfig, embed, init_model
     from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step
 
+    from train_profile import _batch  # benchmarks/ is on sys.path when a script there runs
+
     cfg = dataclasses.replace(ModelConfig.demo(), num_points=points)
-    b, c = 3 * tuples, 256
-    rng = np.random.default_rng(0)
-    xyz = jnp.asarray(rng.normal(size=(b, points, 3)).astype(np.float32) * [20, 20, 2])
-    mask = jnp.asarray(np.arange(points)[None] < int(points * 0.9)).repeat(b, 0)
-    pos = np.zeros((b, b), bool)
-    pos[np.arange(tuples), tuples + np.arange(tuples)] = True
-    batch = {
-        "xyz": xyz, "mask": mask, "pos_mask": jnp.asarray(pos), "neg_mask": jnp.asarray(~pos & ~np.eye(b, dtype=bool)),
-        "pairs": jnp.asarray(np.stack([np.arange(tuples), tuples + np.arange(tuples)], 1), jnp.int32),
-        "corr": jnp.asarray(rng.integers(0, int(points * 0.9), (tuples, c, 2)), jnp.int32),
-        "corr_valid": jnp.ones((tuples, c), bool),
-    }
+    batch = _batch(points, tuples)
+    b = 3 * tuples  # clouds in the batch
     tx = optax.adam(1e-3)
     state = create_train_state(init_model(jax.random.key(0), cfg), tx, jax.random.key(1))
     step = make_pretrain_step(cfg, StepConfig(num_neg=256), tx)
@@ -71,11 +61,11 @@ def _measure(points: int, tuples: int, steps: int, impl: str) -> dict:
     train_cps = steps * b / (time.perf_counter() - t0)
 
     params = state.params
-    out = embed(params, cfg, xyz, mask)
+    out = embed(params, cfg, batch["xyz"], batch["mask"])
     jax.block_until_ready(out)
     t0 = time.perf_counter()
     for _ in range(steps):
-        out = embed(params, cfg, xyz, mask)
+        out = embed(params, cfg, batch["xyz"], batch["mask"])
     jax.block_until_ready(out)
     fwd_cps = steps * b / (time.perf_counter() - t0)
     return {
