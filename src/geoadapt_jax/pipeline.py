@@ -17,123 +17,36 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
-import pathlib
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from geoadapt_jax import atomic, faults
+from geoadapt_jax import faults
+from geoadapt_jax.data.registry import holdout_split, open_dataset
+from geoadapt_jax.eval.analysis import EvalProtocol, evaluate_method, finite_distance, pair_distances
+from geoadapt_jax.eval.analysis import eval_protocol as _protocol_of
+from geoadapt_jax.eval.analysis import pseudo_label_distances, top1_pr
+from geoadapt_jax.workdir import Run, jax_to_numpy, load_params, read_json, save_params, tree_digest, write_json
+
+__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "open_dataset",
+           "plan_stages", "resolved_sections", "run_experiment", "save_params", "stage_config"]
 
 log = logging.getLogger("geoadapt_jax.pipeline")
 
 ALL_STAGES = ("pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate")
 
 
-# ------------------------------------------------------------------------------------ helpers
-def _write_json(path: pathlib.Path, obj: Any) -> None:
-    atomic.write_json(path, obj, indent=2, default=_jsonable)
-
-
-def _jsonable(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x)}")
-
-
 def _say(msg: str) -> None:
     print(f"[geoadapt] {msg}", flush=True)
 
 
-def save_params(path: pathlib.Path, params) -> None:
-    """Writes a parameter pytree as flax msgpack, atomically."""
-    from flax import serialization
+def eval_protocol(target, config) -> EvalProtocol:
+    """The evaluation protocol of a labelled target under an experiment config's ``eval``
+    section (``eval.analysis.eval_protocol`` on the resolved section)."""
+    from geoadapt_jax.train.config import resolve
 
-    atomic.write_bytes(path, serialization.msgpack_serialize(jax_to_numpy(params)))
-
-
-def load_params(path: pathlib.Path):
-    """Reads a parameter pytree written by :func:`save_params` (nested dicts of numpy arrays).
-
-    Raises DataFormatError naming the file when it does not decode (truncated, damaged).
-    """
-    from flax import serialization
-
-    from geoadapt_jax.io import DataFormatError
-
-    with open(path, "rb") as f:
-        data = f.read()
-    try:
-        tree = serialization.msgpack_restore(data)
-    except Exception as e:  # msgpack raises several unrelated types on damaged input
-        raise DataFormatError(f"{path}: expected parameters written by save_params, could not decode "
-                              f"{len(data)} bytes ({type(e).__name__}: {e})") from e
-    if not isinstance(tree, dict):
-        raise DataFormatError(f"{path}: expected a parameter tree (a mapping), decoded a {type(tree).__name__}")
-    return tree
-
-
-def jax_to_numpy(tree):
-    import jax
-
-    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
-
-
-# ---------------------------------------------------------------------------------- datasets
-def _loader(kind: str):
-    from geoadapt_jax import data
-
-    loaders = {
-        "synthetic": data.load_synthetic,
-        "kitti": data.load_kitti,
-        "kitti_bev": data.load_kitti_bev,
-        "mulran": data.load_mulran,
-        "nclt": data.load_nclt,
-        "alita": data.load_alita,
-        "wild_places": data.load_wild_places,
-        "folder": data.load_folder,
-    }
-    if kind not in loaders:
-        raise ValueError(f"unknown dataset kind {kind!r}; known: {sorted(loaders)}")
-    return loaders[kind]
-
-
-def open_dataset(section) -> Any:
-    """Opens the dataset a config section describes (``kind``, ``root``, ``args``).
-
-    A simulated dataset (``kind="synthetic"``) with a ``generate`` block is generated first
-    when its root does not hold it yet (skipped when it does, resumed when partial).
-    """
-    kind, root = section.kind, section.root
-    if kind == "synthetic" and section.get("generate") is not None:
-        # root is the parent folder; the dataset lands in root/<world>_<sensor>/.
-        from geoadapt_jax.data import synthetic
-
-        g = section.generate
-        t0 = time.perf_counter()
-        root = synthetic.generate_dataset(world=g.world, sensor=g.sensor, runs=int(g.runs),
-                                          scans_per_run=int(g.scans_per_run), seed=int(g.seed), out=root,
-                                          revisit_changes=g.get("revisit_changes"))
-        dt = time.perf_counter() - t0
-        if dt > 2.0:
-            _say(f"  simulated {g.world} world ({g.sensor}, {g.runs} runs x {g.scans_per_run} scans) ready in {dt:.0f} s")
-    args = dict(section.get("args") or {})
-    return _loader(kind)(root, **args)
-
-
-def _holdout_split(ds, holdout_runs: Sequence[int]):
-    """(train dataset, validation dataset) of a labelled source: validation queries come from
-    the held-out runs, against the first run as database."""
-    runs = np.unique(ds.sequence)
-    hold = [r for r in runs if int(r) in {int(h) % len(runs) for h in holdout_runs}]
-    if not hold or len(runs) < 2:
-        return ds, None
-    train_idx = np.flatnonzero(~np.isin(ds.sequence, hold))
-    val_idx = np.flatnonzero(np.isin(ds.sequence, hold) | (ds.sequence == runs[0]))
-    return ds.subset(train_idx), ds.subset(val_idx)
+    return _protocol_of(target, resolve(config, "eval"))
 
 
 # ----------------------------------------------------------------------------- stage configs
@@ -177,130 +90,6 @@ def _configs(config):
     return model_cfg, pre, gcc_cfg
 
 
-class Run:
-    """Book-keeping of one experiment run in a workdir: the lock, markers, timings, params files.
-
-    Taking a ``Run`` takes the workdir's lock (``locking.FolderLock``): a second process on the
-    same workdir stops with ``locking.FolderBusyError`` naming the holder; the lock of a killed
-    process is taken over. Release it with ``close()`` (or use the Run as a context manager).
-    ``lock=False`` is for the processes of a multi-host run other than the first, which write
-    their own files under the lock process 0 holds.
-
-    A stage marker ``stages/<stage>.json`` is written after the stage's outputs and records the
-    sha256 of each of them and of the files it was computed from. ``done(stage)`` trusts a marker
-    only while every one of those files still has its recorded checksum; otherwise it says which
-    file is missing, damaged or changed, and the stage runs again (resuming from its newest
-    intact checkpoint, so a completed stage recomputes its outputs in seconds).
-    """
-
-    def __init__(self, workdir, lock: bool = True):
-        from geoadapt_jax import locking
-
-        self.workdir = pathlib.Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self._lock = locking.FolderLock(self.workdir, "workdir").acquire() if lock else None
-        (self.workdir / "stages").mkdir(exist_ok=True)
-        (self.workdir / "params").mkdir(exist_ok=True)
-        if lock:
-            # Half-written files of a killed run (never under a final name): safe to remove under the lock.
-            for d in [self.workdir, *(q for q in self.workdir.rglob("*") if q.is_dir())]:
-                atomic.remove_stale_temps(d)
-
-    def close(self) -> None:
-        """Releases the workdir's lock."""
-        if self._lock is not None:
-            self._lock.release()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def _rel(self, path) -> str:
-        path = pathlib.Path(path)
-        try:
-            return str(path.resolve().relative_to(self.workdir.resolve()))
-        except ValueError:
-            return str(path)
-
-    def digest(self, path) -> str | None:
-        """sha256 of a file (relative paths are under the workdir); None when it does not exist."""
-        path = self.workdir / path
-        return atomic.sha256_file(path) if path.is_file() else None
-
-    def done(self, stage: str, inputs: dict | None = None) -> dict | None:
-        """The stage's marker if the stage completed and its outputs are intact, else None.
-
-        inputs: {name: sha256} of what the stage is computed from now (see ``mark``); a marker
-        recorded from other inputs is not trusted either.
-        """
-        p = self.workdir / "stages" / f"{stage}.json"
-        if not p.is_file():
-            return None
-        try:
-            marker = json.loads(p.read_text())
-            if not isinstance(marker, dict):
-                raise ValueError("not a JSON object")
-        except (OSError, ValueError) as e:
-            _say(f"WARNING stage {stage}: its marker {p} is unreadable ({e}); running the stage again")
-            return None
-        outputs = marker.get("outputs")
-        if outputs is None:
-            return marker  # a marker written before outputs were recorded: trusted as it was then
-        for rel, digest in outputs.items():
-            f = self.workdir / rel
-            problem = None
-            if not f.is_file():
-                problem = "is missing"
-            elif atomic.sha256_file(f) != digest:
-                problem = "does not match the checksum its stage recorded (damaged or changed since)"
-            if problem:
-                _say(f"WARNING stage {stage}: its output {f} {problem}; running the stage again")
-                return None
-        for name, digest in (inputs or {}).items():
-            was = (marker.get("inputs") or {}).get(name)
-            if was is not None and was != digest:
-                _say(f"WARNING stage {stage}: it was computed from another {name} than the one there now; "
-                     f"running the stage again")
-                self.discard_checkpoints(stage)
-                return None
-        return marker
-
-    def marked(self, stage: str) -> bool:
-        """Whether the stage has a marker file (it completed once; ``done`` says if it still holds)."""
-        return (self.workdir / "stages" / f"{stage}.json").is_file()
-
-    def discard_checkpoints(self, stage: str) -> None:
-        """Moves checkpoints/<stage> aside (its steps were trained from other inputs)."""
-        ck = self.workdir / "checkpoints" / stage
-        if ck.is_dir():
-            aside = ck.with_name(f"{stage}.stale.{int(time.time())}")
-            os.replace(ck, aside)
-            _say(f"  its checkpoints were moved to {aside}")
-
-    def mark(self, stage: str, seconds: float, outputs=(), inputs: dict | None = None, **info) -> None:
-        """Writes the stage's marker, with the sha256 of each output file (paths) and the inputs
-        ({name: sha256}) it was computed from."""
-        digests = {self._rel(o): atomic.sha256_file(o) for o in outputs}
-        _write_json(self.workdir / "stages" / f"{stage}.json",
-                    {"stage": stage, "seconds": seconds, **info, "outputs": digests, "inputs": dict(inputs or {})})
-        faults.point(f"stage-done:{stage}")
-
-    def params_path(self, name: str) -> pathlib.Path:
-        return self.workdir / "params" / f"{name}.msgpack"
-
-    def timings(self) -> dict:
-        out = {}
-        for p in sorted((self.workdir / "stages").glob("*.json")):
-            try:
-                d = json.loads(p.read_text())
-                out[d["stage"]] = round(float(d["seconds"]), 1)
-            except (OSError, ValueError, KeyError, TypeError):
-                continue  # an unreadable marker is reported by done()
-        return out
-
-
 def _report_nonfinite(stage: str, tally) -> dict:
     """Says how many non-finite points the readers dropped during a stage; returns the counts."""
     s = tally.summary()
@@ -312,31 +101,6 @@ def _report_nonfinite(stage: str, tally) -> dict:
 
 
 # ----------------------------------------------------------------------------------- stages
-def tree_digest(tree) -> str:
-    """sha256 of a pytree's structure and leaf values (dtype, shape and bytes of every leaf, in
-    path order): what a stage marker records of the parameters a stage was computed from."""
-    import hashlib
-
-    import jax
-
-    h = hashlib.sha256()
-    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-    for path, leaf in leaves:
-        a = np.ascontiguousarray(np.asarray(leaf))
-        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def _read_json(path: pathlib.Path) -> dict:
-    if not path.is_file():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except ValueError:
-        return {}
-
-
 def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     from geoadapt_jax import io
     from geoadapt_jax.train import run_pretrain
@@ -355,7 +119,7 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
                                            mesh=mesh))
     save_params(run.params_path("pretrain"), params)
     vp = run.workdir / "pretrain_val.json"
-    val = _read_json(vp)
+    val = read_json(vp)
     sections = resolved_sections(config)
     run.mark("pretrain", time.perf_counter() - t0, outputs=[run.params_path("pretrain")] + ([vp] if val else []),
              validation=val, config={k: sections[k] for k in ("pretrain", "model", "augment")},
@@ -382,7 +146,7 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
                                                    source_train, str(run.workdir), mesh=mesh))
     save_params(run.params_path("gcc"), gcc_params)
     vp = run.workdir / "gcc_val.json"
-    val = _read_json(vp)
+    val = read_json(vp)
     run.mark("gcc", time.perf_counter() - t0, outputs=[run.params_path("gcc")] + ([vp] if val else []), inputs=inputs,
              validation=val, config={"gcc": resolved_sections(config)["gcc"]}, candidates=val.get("candidates"),
              nonfinite_points=_report_nonfinite("gcc", tally))
@@ -458,195 +222,6 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
     return params
 
 
-# ------------------------------------------------------------------------------- evaluation
-@dataclasses.dataclass(frozen=True)
-class EvalProtocol:
-    """What the evaluate stage measures on a target, chosen once from its runs and splits.
-
-    kind: "inter_sequence" (queries of one run against the database clouds of another, every
-      ordered pair of runs; Wild-Places test regions, NCLT's and ALITA's query / database splits)
-      or "intra_sequence" (one run: LoGG3D-Net's protocol, a query against every scan at least
-      ``time_window`` seconds older).
-    rows: [R] target indices evaluated; per row: positions [R, 3] m, run_ids [R], times [R] s,
-      query [R] bool, database [R] bool.
-    radius: a retrieval is correct within it (m); t_pos / t_neg: precision-recall thresholds (m);
-    time_window: seconds (intra-sequence only).
-    """
-
-    kind: str
-    rows: np.ndarray
-    positions: np.ndarray
-    run_ids: np.ndarray
-    times: np.ndarray
-    query: np.ndarray
-    database: np.ndarray
-    radius: float
-    t_pos: float
-    t_neg: float
-    time_window: float
-
-    def separated(self, i, j) -> np.ndarray:
-        """Row pairs that may be a query and its match: other runs (inter-sequence), or at least
-        time_window seconds apart (intra-sequence)."""
-        if self.kind == "inter_sequence":
-            return self.run_ids[i] != self.run_ids[j]
-        return np.abs(self.times[i] - self.times[j]) >= self.time_window
-
-    def describe(self, sgv_top_k: int) -> str:
-        r = f"{self.radius:g}"
-        if self.kind == "intra_sequence":
-            return (
-                f"Intra-sequence (LoGG3D-Net's protocol; the target has a single run): a query counts only with at "
-                f"least {self.time_window:g} s of the run before it, and its database is every scan at least "
-                f"{self.time_window:g} s older; it is a revisit if that database holds a scan within {r} m. R@N: of "
-                f"the revisit queries, those with a scan within {r} m among their top N (R@1% uses the top "
-                f"max(round(S/100), 1) of the S scans). F1-max over 1000 thresholds on the top-1 distance: true "
-                f"positive within {self.t_pos:g} m, false positive beyond {self.t_neg:g} m, in between ignored. SGV "
-                f"re-ranks the top {sgv_top_k} by v^T M v / N.")
-        db_all = bool(self.database.all())
-        db = "all of run i" if db_all else "run i's clouds of the database split"
-        q = "run j's clouds inside the test regions" if db_all else "run j's clouds of the query split"
-        return (
-            f"Inter-sequence: every ordered pair of runs (i, j), i != j, that has database and query clouds; "
-            f"queries are {q}, the database is {db}; a query is correct if a retrieved database cloud lies within "
-            f"{r} m; R@1% uses the top max(round(N_db/100), 1). Recalls are averaged over run pairs. SGV re-ranks "
-            f"the top {sgv_top_k} by v^T M v / N.")
-
-
-def eval_protocol(target, config) -> EvalProtocol:
-    """The evaluation protocol of a labelled target (``config.eval``; see ``train.config``).
-
-    Raises ValueError, before any work, when the target has nothing to evaluate: no query or
-    no database cloud, or an inter-sequence protocol asked of a single run.
-    """
-    from geoadapt_jax.train.config import resolve
-
-    e = resolve(config, "eval")
-    kind = e["protocol"]
-    if kind not in ("auto", "inter_sequence", "intra_sequence"):
-        raise ValueError(f"eval.protocol must be 'auto', 'inter_sequence' or 'intra_sequence', got {kind!r}")
-    seq = np.asarray(target.sequence)
-    if kind == "auto":
-        kind = "intra_sequence" if len(np.unique(seq)) == 1 else "inter_sequence"
-    splits = target.splits
-    name = getattr(target, "name", "target")
-    if kind == "inter_sequence":
-        q = np.asarray(splits.get("query", np.zeros(0, np.int64)), np.int64)
-        db = np.asarray(splits.get("database", np.arange(len(target))), np.int64)
-        rows = np.union1d(q, db)
-        query, database = np.isin(rows, q), np.isin(rows, db)
-        if not query.any():
-            raise ValueError(
-                f"evaluate: target {name!r} has no query clouds (split 'query' is empty or missing; "
-                f"splits: { {k: len(v) for k, v in splits.items()} }). Wild-Places needs its test regions "
-                f"(ROOT/<Env>/test_regions.json or the dataset's test_regions argument); NCLT and ALITA name "
-                f"their query runs. A single-run target takes --config.eval.protocol=intra_sequence.")
-        if len(np.unique(seq[rows])) < 2:
-            raise ValueError(f"evaluate: the inter-sequence protocol needs two runs, target {name!r} has one "
-                             f"(use --config.eval.protocol=intra_sequence or auto)")
-    else:
-        rows = np.arange(len(target))
-        query = database = np.ones(rows.size, bool)
-    tw = e["time_window"]
-    if tw is None:
-        tw = float((getattr(target, "meta", None) or {}).get("time_window") or 30.0)
-    times = np.asarray(target.timestamps, np.float64)[rows]
-    if kind == "intra_sequence":
-        if len(np.unique(seq)) > 1:
-            raise ValueError(f"evaluate: the intra-sequence protocol reads one run, target {name!r} has "
-                             f"{len(np.unique(seq))} (use eval.protocol=inter_sequence or auto)")
-        query = times - times.min() >= float(tw)
-        if not query.any():
-            raise ValueError(f"evaluate: target {name!r} spans {np.ptp(times):.1f} s, less than the "
-                             f"intra-sequence time window of {float(tw):g} s: no scan can be a query")
-    return EvalProtocol(kind, rows, target.positions()[rows], seq[rows], times, query, database,
-                        float(e["radius"]), float(e["t_pos"]), float(e["t_neg"]), float(tw))
-
-
-def _pair_distances(desc, proto: EvalProtocol, rng, max_pairs=20000):
-    """L2 descriptor distances of ground-truth positive and negative pairs (Fig. 2): positives
-    within t_pos, negatives beyond t_neg, both separated as the protocol's queries and matches."""
-    from scipy.spatial import cKDTree
-
-    pos = proto.positions
-    qi = np.flatnonzero(proto.query)
-    tree = cKDTree(pos[:, :2])
-    pos_pairs = []
-    for i in qi:
-        for j in tree.query_ball_point(pos[i, :2], proto.t_pos):
-            if proto.separated(i, j):
-                pos_pairs.append((i, j))
-    pos_pairs = np.asarray(pos_pairs, np.int64).reshape(-1, 2)
-    if len(pos_pairs) > max_pairs:
-        pos_pairs = pos_pairs[rng.choice(len(pos_pairs), max_pairs, replace=False)]
-    a = rng.choice(qi, size=max(len(pos_pairs), 1) * 2)
-    b = rng.integers(0, len(pos), size=a.size)
-    far = np.linalg.norm(pos[a, :2] - pos[b, :2], axis=1) >= proto.t_neg
-    neg_pairs = np.stack([a[far], b[far]], 1)[: max(len(pos_pairs), 1)]
-    d = lambda pp: np.linalg.norm(desc[pp[:, 0]] - desc[pp[:, 1]], axis=1) if len(pp) else np.zeros(0)  # noqa: E731
-    return d(pos_pairs), d(neg_pairs)
-
-
-def _top1_pr(desc, proto: EvalProtocol, top1=None):
-    """Precision-recall of top-1 retrieval over every ordered (database run, query run) pair,
-    queries pooled (inter-sequence).
-
-    top1: for a method that ranks rather than compares descriptors (SGV, ScanContext), the
-    list of (q_rows [Q], db_rows [B], idx [Q] into db_rows, dist [Q]) its rank function saw, one
-    per run pair, with dist its top-1 distance (smaller = more alike; -score for SGV); default
-    L2 retrieval on ``desc``.
-    """
-    from geoadapt_jax.eval import retrieval_precision_recall, topk_neighbours
-
-    if top1 is None:
-        top1 = []
-        run_ids = proto.run_ids
-        runs = np.unique(run_ids)
-        for i in runs:
-            db = np.flatnonzero((run_ids == i) & proto.database)
-            if not db.size:
-                continue
-            for j in runs:
-                if i == j:
-                    continue
-                q = np.flatnonzero((run_ids == j) & proto.query)
-                if not q.size:
-                    continue
-                idx, dist = topk_neighbours(desc[q], desc[db], 1)
-                top1.append((q, db, idx[:, 0], dist[:, 0]))
-    d1, g1, rev = [], [], []
-    pos = proto.positions
-    for q, db, idx, dist in top1:
-        geo = np.linalg.norm(pos[q, None, :2] - pos[None, db, :2], axis=-1)
-        d1.append(np.asarray(dist, np.float64))  # inf (an empty slot): never predicted positive
-        g1.append(geo[np.arange(q.size), np.maximum(np.asarray(idx), 0)])
-        rev.append(geo.min(axis=1) <= proto.t_pos)
-    return retrieval_precision_recall(np.concatenate(d1), np.concatenate(g1), np.concatenate(rev), t_pos=proto.t_pos,
-                                      t_neg=proto.t_neg)
-
-
-def _finite_distance(d) -> np.ndarray:
-    """Top-1 distances with empty slots (inf) put just beyond the largest finite one."""
-    d = np.asarray(d, np.float64)
-    fin = np.isfinite(d)
-    return np.where(fin, d, (d[fin].max() + 1.0) if fin.any() else 1.0)
-
-
-def _evaluate(proto: EvalProtocol, desc=None, inter_rank=None, intra_rank=None) -> dict:
-    """One method on the protocol: {"R@1", "R@5", "R@1%", ["F1max"], "curve" (intra only)}."""
-    from geoadapt_jax import eval as ev
-
-    if proto.kind == "inter_sequence":
-        r = ev.evaluate_inter_sequence(desc, proto.positions, proto.run_ids, proto.query, radius=proto.radius,
-                                       rank_fn=inter_rank, database_mask=None if proto.database.all() else proto.database)
-        return {k: float(r[k]) for k in ("R@1", "R@5", "R@1%")}
-    r = ev.evaluate_intra_sequence(desc, proto.positions, proto.times, time_window=proto.time_window,
-                                   revisit_radius=proto.radius, t_neg=proto.t_neg, rank_fn=intra_rank)
-    out = {k: float(r[k]) for k in ("R@1", "R@5", "R@1%", "F1max")}
-    out["num_queries"], out["num_revisits"] = int(r["num_queries"]), int(r["num_revisits"])
-    return {**out, "curve": r["curve"]}
-
-
 def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pre_cfg, gcc_params, gcc_cfg,
                    labels=None, notes=(), proto: EvalProtocol | None = None):
     """Evaluates every method on the target's evaluation protocol and writes the report."""
@@ -683,7 +258,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         emb[name] = embed_clouds(params, model_cfg, target, rows, pre_cfg, batch_size=int(config.embed_batch),
                                  seed=int(config.seed), with_local=name == "source_only", keep_clouds=name == "source_only",
                                  desc=f"embed {name}")
-        record(name, _evaluate(proto, desc=emb[name]["global"]))
+        record(name, evaluate_method(proto, desc=emb[name]["global"]))
 
     # SGV re-ranking of the top-k by the SGV score; local features come from the source local
     # decoder, which adaptation leaves untouched, so both re-rankings use the same features.
@@ -717,9 +292,9 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
                 idx, _ = ev.topk_neighbours(desc[q_rows], desc, max(depth, k_sgv), db_valid=db_valid)
                 rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
                                    src["xyz"], src["local"], src["mask"], **sgv)
-                return rr.rankings[:, :depth], _finite_distance(-rr.scores[:, 0])
+                return rr.rankings[:, :depth], finite_distance(-rr.scores[:, 0])
 
-            record(f"{name}_sgv", _evaluate(proto, desc, inter_rank=inter_rank, intra_rank=intra_rank))
+            record(f"{name}_sgv", evaluate_method(proto, desc, inter_rank=inter_rank, intra_rank=intra_rank))
 
     if e["scancontext"]:
         sc = ev.scancontext
@@ -734,9 +309,9 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         def sc_intra(q_rows, db_valid, depth):
             m = sc.retrieve(scs[q_rows], scs, sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates),
                             db_valid=db_valid)
-            return np.asarray(m.idx)[:, :depth], _finite_distance(np.asarray(m.dist)[:, 0])
+            return np.asarray(m.idx)[:, :depth], finite_distance(np.asarray(m.dist)[:, 0])
 
-        record("scancontext", _evaluate(proto, scs.reshape(len(scs), -1), inter_rank=sc_inter, intra_rank=sc_intra))
+        record("scancontext", evaluate_method(proto, scs.reshape(len(scs), -1), inter_rank=sc_inter, intra_rank=sc_intra))
 
     # Pseudo-label quality against ground truth: a diagnostic, reported only.
     stats = None
@@ -752,14 +327,14 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         extras["notes"] = "\n".join(notes)
     if "source_only" in emb and "geoadapt" in emb:
         extras["histograms"] = {
-            "before": _pair_distances(emb["source_only"]["global"], proto, np.random.default_rng(0)),
-            "after": _pair_distances(emb["geoadapt"]["global"], proto, np.random.default_rng(0)),
+            "before": pair_distances(emb["source_only"]["global"], proto, np.random.default_rng(0)),
+            "after": pair_distances(emb["geoadapt"]["global"], proto, np.random.default_rng(0)),
         }
     if proto.kind == "inter_sequence":
         for name in methods:
             if name not in emb and name not in top1:
                 continue
-            c = _top1_pr(emb[name]["global"] if name in emb else None, proto, top1.get(name))
+            c = top1_pr(emb[name]["global"] if name in emb else None, proto, top1.get(name))
             curves[name] = (c.precision, c.recall)
             methods[name]["F1max"] = float(ev.f1_max(c)[0])
     extras["pr_curves"] = {name: curves[name] for name in methods if name in curves}
@@ -792,23 +367,6 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]], config={"eval": e},
              protocol=proto.kind, nonfinite_points=nonfinite)
     return results, paths
-
-
-def pseudo_label_distances(labels, positions):
-    """Ground-truth distances of the pseudo-labelled pairs of the anchors kept for training.
-
-    Args:
-      labels: ``pseudo_labels.PseudoLabels``.
-      positions: [num_clouds, 2|3] float, metres, indexed by cloud id.
-
-    Returns:
-      (positives [P], negatives [M]) float64 metres, anchor to candidate (the listed,
-      scored negatives), the pairs and distances ``pseudo_labels.statistics`` counts.
-    """
-    p = np.asarray(positions, np.float64)
-    keep = ~np.asarray(labels.excluded, bool)
-    d = np.linalg.norm(p[np.asarray(labels.anchors)][:, None, :] - p[np.asarray(labels.candidates)], axis=-1)
-    return d[np.asarray(labels.positive, bool) & keep[:, None]], d[np.asarray(labels.negative, bool) & keep[:, None]]
 
 
 def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg, others=None) -> dict:
@@ -879,15 +437,67 @@ def _example_pairs(emb, proto: EvalProtocol, gcc_params, gcc_cfg, k: int = 50) -
 
 
 # ------------------------------------------------------------------------------------ driver
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of the main job, as the driver plans it.
+
+    needs: stages whose outputs it reads; they run (or load their outputs) before it.
+    reads_if_done: stages whose outputs it reads only when they completed once (their marker
+      exists): evaluation reports every method that was trained, and trains none itself.
+    outputs: what it writes into the workdir (besides its marker ``stages/<name>.json`` and its
+      ``checkpoints/<name>/``).
+    """
+
+    name: str
+    needs: tuple[str, ...] = ()
+    reads_if_done: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+
+
+STAGES = (
+    Stage("pretrain", outputs=("params/pretrain.msgpack", "pretrain_val.json")),
+    Stage("gcc", needs=("pretrain",), outputs=("params/gcc.msgpack", "gcc_val.json")),
+    Stage("pseudo_label", needs=("pretrain", "gcc"), outputs=("pseudo_labels.npz",)),
+    Stage("adapt", needs=("pretrain", "pseudo_label"), outputs=("params/adapt.msgpack",)),
+    Stage("supervised", needs=("pretrain",), outputs=("params/supervised.msgpack",)),
+    Stage("evaluate", needs=("pretrain", "gcc"), reads_if_done=("pseudo_label", "adapt", "supervised"),
+          outputs=("results.json", "report.md", "plots/")),
+)
+assert tuple(s.name for s in STAGES) == ALL_STAGES
+
+
+def plan_stages(wanted: Sequence[str], marked) -> tuple[str, ...]:
+    """The stages a run of ``wanted`` goes through, in order: the wanted ones, what they need,
+    and what they read of the stages that completed once (``marked(name) -> bool``). A stage in
+    the plan whose outputs are intact loads them instead of running again."""
+    by_name = {s.name: s for s in STAGES}
+    unknown = sorted(set(wanted) - set(by_name))
+    if unknown:
+        raise ValueError(f"unknown stages {unknown}; known: {list(ALL_STAGES)}")
+    plan: set[str] = set()
+
+    def add(name):
+        if name not in plan:
+            plan.add(name)
+            for need in by_name[name].needs:
+                add(need)
+
+    for name in wanted:
+        add(name)
+    for name in sorted(plan):
+        for done in by_name[name].reads_if_done:
+            if marked(done):
+                add(done)
+    return tuple(s.name for s in STAGES if s.name in plan)
+
+
 def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict | None:
     """Runs the configured stages of one experiment in ``workdir``; returns results (or None
     when ``evaluate`` is not among the stages)."""
     from geoadapt_jax import distributed
 
     stages = list(stages or [s.strip() for s in str(config.stages).split(",") if s.strip()])
-    unknown = sorted(set(stages) - set(ALL_STAGES))
-    if unknown:
-        raise ValueError(f"unknown stages {unknown}; known: {list(ALL_STAGES)}")
+    plan_stages(stages, lambda _: False)  # unknown stage names stop here, before any work
     distributed.initialize(config)
     # Data-parallel over every device there is (GSPMD); a single device runs without a mesh.
     import jax
@@ -904,43 +514,38 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
 
     t_start = time.perf_counter()
     model_cfg, pre, gcc_cfg = _configs(config)
-    _write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
+    write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
 
     # Open (and for the simulated default, generate) both datasets before any training.
     source = open_dataset(config.source)
     target = open_dataset(config.target)
-    source_train, source_val = _holdout_split(source, list(config.source.get("holdout_runs") or []))
+    source_train, source_val = holdout_split(source, list(config.source.get("holdout_runs") or []))
     target_train = target.subset("train")
     target_view = target_train.without_poses()
     _say(f"source {config.source.name}: {len(source_train)} training scans"
          f"{'' if source_val is None else f', {len(source_val)} validation scans'}; "
          f"target {config.target.name}: {len(target_view)} unlabelled training clouds, {len(target)} in all")
-    want = set(stages)
+    plan = plan_stages(stages, run.marked)
     proto = None
-    if "evaluate" in want:
+    if "evaluate" in plan:
         proto = eval_protocol(target, config)  # a target with nothing to evaluate stops here
         _say(f"target evaluation: {proto.kind.replace('_', '-')} protocol, {int(proto.query.sum())} queries over "
              f"{len(np.unique(proto.run_ids))} run(s)")
     if len(target_view) < 2:
         raise ValueError(f"target {config.target.name!r}: {len(target_view)} training clouds (split 'train'); "
                          f"pseudo-labelling needs at least 2")
-    need_pre = want & {"pretrain", "gcc", "pseudo_label", "adapt", "supervised", "evaluate"}
-    params = pretrain_stage(config, run, source_train, source_val, mesh) if need_pre else None
-    gcc_params = None
-    if want & {"gcc", "pseudo_label", "adapt", "evaluate"}:
-        gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh)
+    params = pretrain_stage(config, run, source_train, source_val, mesh)  # every stage needs it
+    gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh) if "gcc" in plan else None
     labels = None
-    # A stage that ran before (it has a marker) feeds the evaluation; its stage function
-    # verifies the marker and recomputes damaged outputs.
-    if want & {"pseudo_label", "adapt"} or (want & {"evaluate"} and run.marked("pseudo_label")):
+    if "pseudo_label" in plan:
         labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"],
                                     mesh)
         st = labels_summary(labels)
         _say(f"  pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
              f"{st['excluded_anchors']} anchors excluded")
-    methods = {"source_only": params} if "evaluate" in want else {}
+    methods = {"source_only": params} if "evaluate" in plan else {}
     notes = []
-    if want & {"adapt"} or ("evaluate" in want and run.marked("adapt")):
+    if "adapt" in plan:
         pair_labels = labels.to_pair_labels(len(target_view), negatives=str(resolve(config, "pseudo")["negatives"]))
         # Anchors the batcher can use: a positive and a negative under the configured negatives rule.
         usable = int(pair_labels.valid_anchors().size)
@@ -954,13 +559,13 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
             methods["geoadapt"] = params
         else:
             methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh)
-    if "supervised" in want or ("evaluate" in want and run.marked("supervised")):
+    if "supervised" in plan:
         # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
         pr = resolve(config, "pretrain")
         gt = mine_pairs(target_train.positions(), float(pr["pos_radius"]), float(pr["neg_radius"]))
         methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh)
     results = None
-    if "evaluate" in want:
+    if "evaluate" in plan:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,
                                         labels, notes=notes, proto=proto)
         _say(f"report: {paths['report']}  results: {paths['results']}  plots: {len(paths['plots'])} in "

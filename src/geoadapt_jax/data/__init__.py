@@ -41,6 +41,7 @@ from geoadapt_jax.data.dataset import (
 )
 from geoadapt_jax.data.mining import PairLabels, RevisitFlags, mine_pairs, revisit_flags
 from geoadapt_jax.data.preprocess import PreprocessConfig, pad_raw, preprocess_batch, preprocess_scan
+from geoadapt_jax.data.registry import KINDS, holdout_split, loader, open_dataset
 from geoadapt_jax.data import safe_pickle
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "DatasetNotFoundError",
     "EvalLoader",
     "EvalPair",
+    "KINDS",
     "KITTI_SEQUENCES",
     "LabelAccessError",
     "MULRAN_SEQUENCES",
@@ -64,6 +66,7 @@ __all__ = [
     "augment",
     "augment_batch",
     "flip",
+    "holdout_split",
     "iterate_clouds",
     "jitter",
     "load_alita",
@@ -74,7 +77,9 @@ __all__ = [
     "load_nclt",
     "load_synthetic",
     "load_wild_places",
+    "loader",
     "mine_pairs",
+    "open_dataset",
     "pad_raw",
     "preprocess_batch",
     "preprocess_scan",

@@ -10,6 +10,7 @@ from geoadapt_jax.eval.protocols import (
     evaluate_inter_sequence,
     evaluate_intra_sequence,
     evaluate_query_database,
+    run_pairs,
 )
 from geoadapt_jax.eval.recall import (
     RecallResult,
@@ -38,6 +39,7 @@ __all__ = [
     "precision_recall",
     "recall_at_n",
     "recall_from_rankings",
+    "run_pairs",
     "retrieval_precision_recall",
     "retrieval_result",
     "scancontext",

@@ -30,6 +30,7 @@ __all__ = [
     "evaluate_inter_sequence",
     "evaluate_intra_sequence",
     "evaluate_query_database",
+    "run_pairs",
 ]
 
 # True-match radius per target benchmark (metres), as in the paper.
@@ -71,6 +72,38 @@ def average_results(results) -> dict:
     return out
 
 
+def run_pairs(run_ids, query_mask, database_mask=None, environment_ids=None):
+    """The ordered run pairs of the inter-sequence protocol, in evaluation order.
+
+    Args:
+      run_ids: [S] int or str, run of each cloud.
+      query_mask: [S] bool, the cloud may be a query.
+      database_mask: optional [S] bool, the cloud may be in a database (default: every cloud).
+      environment_ids: optional [S]; runs are paired within an environment (default: one).
+
+    Yields:
+      (env, i, j, q_rows, db_rows) for every environment and every database run i and query run
+      j != i of it that has database clouds and query clouds: q_rows [Q] and db_rows [B] int64
+      cloud indices (run j's queries, run i's database clouds).
+    """
+    runs = np.asarray(run_ids)
+    qmask = np.asarray(query_mask, bool)
+    dbmask = np.ones(runs.shape[0], bool) if database_mask is None else np.asarray(database_mask, bool)
+    envs = np.zeros(runs.shape[0], np.int64) if environment_ids is None else np.asarray(environment_ids)
+    for env in np.unique(envs):
+        env_runs = np.unique(runs[envs == env])
+        for i in env_runs:  # database run
+            db_rows = np.flatnonzero((envs == env) & (runs == i) & dbmask)
+            if db_rows.size == 0:
+                continue
+            for j in env_runs:  # query run
+                if i == j:
+                    continue
+                q_rows = np.flatnonzero((envs == env) & (runs == j) & qmask)
+                if q_rows.size:
+                    yield env, i, j, q_rows, db_rows
+
+
 def evaluate_inter_sequence(desc, positions, run_ids, query_mask, *, environment_ids=None, radius: float = 3.0,
                             ns=(1, 5), rank_fn=None, chunk: int = 1024, database_mask=None) -> dict:
     """Inter-sequence evaluation over ordered run pairs (Wild-Places; NCLT and ALITA through
@@ -108,29 +141,19 @@ def evaluate_inter_sequence(desc, positions, run_ids, query_mask, *, environment
                          f" run_ids {runs.shape[0]}, query_mask {qmask.shape[0]}, environment_ids {envs.shape[0]},"
                          f" database_mask {dbmask.shape[0]}")
     pairs, per_env = {}, {}
+    env_results: dict = {}
+    for env, i, j, q_rows, db_rows in run_pairs(runs, qmask, dbmask, envs):
+        if rank_fn is None:
+            res = evaluate_query_database(desc[q_rows], desc[db_rows], pos[q_rows], pos[db_rows], radius, ns,
+                                          chunk=chunk)
+        else:
+            depth = max([int(n) for n in ns] + [max(int(round(db_rows.size / 100.0)), 1)])
+            ranks = np.asarray(rank_fn(q_rows, db_rows, depth))
+            res = evaluate_query_database(None, None, pos[q_rows], pos[db_rows], radius, ns, rankings=ranks)
+        pairs[f"{env}:{i}->{j}"] = res
+        env_results.setdefault(env, []).append(res)
     for env in np.unique(envs):
-        env_runs = np.unique(runs[envs == env])
-        env_results = []
-        for i in env_runs:  # database run
-            db_rows = np.flatnonzero((envs == env) & (runs == i) & dbmask)
-            if db_rows.size == 0:
-                continue
-            for j in env_runs:  # query run
-                if i == j:
-                    continue
-                q_rows = np.flatnonzero((envs == env) & (runs == j) & qmask)
-                if q_rows.size == 0:
-                    continue
-                if rank_fn is None:
-                    res = evaluate_query_database(desc[q_rows], desc[db_rows], pos[q_rows], pos[db_rows], radius, ns,
-                                                  chunk=chunk)
-                else:
-                    depth = max([int(n) for n in ns] + [max(int(round(db_rows.size / 100.0)), 1)])
-                    ranks = np.asarray(rank_fn(q_rows, db_rows, depth))
-                    res = evaluate_query_database(None, None, pos[q_rows], pos[db_rows], radius, ns, rankings=ranks)
-                pairs[f"{env}:{i}->{j}"] = res
-                env_results.append(res)
-        mean = average_results(env_results)
+        mean = average_results(env_results.get(env, []))
         if mean:
             per_env[str(env)] = mean
     overall = average_results(list(per_env.values()))
