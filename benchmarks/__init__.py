@@ -1,0 +1,9 @@
+"""The project's benchmarks, one module per topic, each run from the repository root as
+
+    .venv/bin/python -m benchmarks.<topic> <measurement> [options]     # e.g. benchmarks.gcc throughput
+
+`benchmarks.harness` holds what they share (timers, peak memory, one process per setting, the
+tables they write into benchmarks/results/<topic>.md); `benchmarks._internals` is the one module
+that reaches into the library's private names. `python -m benchmarks.assemble_results` joins the
+recorded tables into benchmarks/RESULTS.md.
+"""

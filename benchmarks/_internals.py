@@ -1,0 +1,202 @@
+"""The library internals the benchmarks measure: the only module of benchmarks/ that touches a
+private name of geoadapt_jax.
+
+Each name says which public name should replace it once the library has one (a module of test
+oracles and references, and the GCC's internals as the benchmarks time them). Nothing here
+changes what the library computes: the reference routes give the same numbers by another
+composition, and the settings switched here are the ones the library reads when a call is traced.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+
+# ------------------------------------------------------------------------------ GCC (gcc/batched.py)
+def score_pairs_reference(*args, **kwargs):
+    """The plain chunked vmap of the one-pair GCC functions (`gcc.score_pairs` before its fast path).
+    Public replacement: testing.score_pairs_reference."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._score_pairs_reference(*args, **kwargs)
+
+
+def match_rhs(feat_a):
+    """[N, C] -> [N, C+1], the right-hand side of the matching product.
+    Public replacement: testing.gcc_match_rhs."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._match_rhs(feat_a)
+
+
+def match_lhs(feat_b, mask_b):
+    """[N, C], [N] -> [N, C+1], the left-hand side of the matching product (masked rows pushed away).
+    Public replacement: testing.gcc_match_lhs."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._match_lhs(feat_b, mask_b)
+
+
+def first_argmin_rows(scores, axis=0):
+    """First-index argmin of the matching product along ``axis`` (the library's tournament).
+    Public replacement: testing.gcc_first_argmin."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._first_argmin_rows(scores, axis)
+
+
+def pair_lengths(xyz_t):
+    """[3, N] -> [N, N] pairwise distances, as the consistency matrix builds them.
+    Public replacement: testing.gcc_pair_lengths."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._lengths(xyz_t)
+
+
+def chunked(fn, args, step):
+    """``fn`` over leading-axis chunks of ``step`` rows of ``args``, concatenated (the matching's loop).
+    Public replacement: testing.gcc_chunked."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._chunked(fn, args, step)
+
+
+def match_bytes() -> int:
+    """Bytes of the matching product per step (`batched._MATCH_BYTES`).
+    Public replacement: testing.GCC_MATCH_BYTES."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._MATCH_BYTES
+
+
+def argmin_block() -> int:
+    """Rows per block of the blocked first-index argmin (`batched._ARGMIN_BLOCK`).
+    Public replacement: testing.GCC_ARGMIN_BLOCK."""
+    from geoadapt_jax.gcc import batched
+
+    return batched._ARGMIN_BLOCK
+
+
+def set_matching(argmin_block: int, match_bytes: int) -> tuple[int, int]:
+    """Sets the matching's argmin block and step size (read when a call is traced); returns the
+    previous pair. ``(1, 4 << 20)`` is the route before the blocked argmin (a tournament over all
+    rows in 4 MiB steps). Public replacement: a testing.gcc_matching_settings context manager."""
+    from geoadapt_jax.gcc import batched
+
+    previous = batched._ARGMIN_BLOCK, batched._MATCH_BYTES
+    batched._ARGMIN_BLOCK, batched._MATCH_BYTES = int(argmin_block), int(match_bytes)
+    return previous
+
+
+@contextlib.contextmanager
+def matching(argmin_block: int, match_bytes: int):
+    """`set_matching` for the block's duration."""
+    previous = set_matching(argmin_block, match_bytes)
+    try:
+        yield
+    finally:
+        set_matching(*previous)
+
+
+def use_context_median(median_fn) -> None:
+    """Replaces the anchor context's masked median (`classifier._masked_median`) for the rest of
+    the process, e.g. by the full sort it was before. Public replacement: a testing hook or a
+    GCCConfig field naming the median's algorithm."""
+    from geoadapt_jax.gcc import classifier
+
+    classifier._masked_median = median_fn
+
+
+# ------------------------------------------------------------------------------ GCC (gcc/core.py)
+def safe_norm(x):
+    """The power iteration's norm (`core._safe_norm`). Public replacement: testing.safe_norm."""
+    from geoadapt_jax.gcc import core
+
+    return core._safe_norm(x)
+
+
+def power_eps() -> float:
+    """The power iteration's normalisation epsilon (`core._POWER_EPS`).
+    Public replacement: testing.POWER_EPS."""
+    from geoadapt_jax.gcc import core
+
+    return core._POWER_EPS
+
+
+# ------------------------------------------------------------------------------ pseudo-labelling
+def default_workers(mesh=None) -> int:
+    """Worker threads `score_candidates` uses when not told (`pseudo_labels._default_workers`).
+    Public replacement: pseudo_labels.default_workers."""
+    from geoadapt_jax import pseudo_labels
+
+    return pseudo_labels._default_workers(mesh)
+
+
+# ------------------------------------------------------------------------------ pipeline
+def stage_configs(config):
+    """(ModelConfig, {"source"|"target": PreprocessConfig}, GCCConfig) of an experiment config
+    (`pipeline._configs`). Public replacement: the pipeline's public config reader."""
+    from geoadapt_jax import pipeline
+
+    return pipeline._configs(config)
+
+
+def dataset_loader(kind: str):
+    """The loader function of a dataset kind of the config (`pipeline._loader`).
+    Public replacement: the pipeline's or geoadapt_jax.data's public loader lookup."""
+    from geoadapt_jax import pipeline
+
+    return pipeline._loader(kind)
+
+
+# ------------------------------------------------------------------------------ ops
+def use_reference_neighbour_ops() -> None:
+    """Swaps the fast kNN and FPS kernels for their first implementations, model-wide, for the rest
+    of the process (`neighbors._knn` <- `_knn_reference_jit`, `sampling._fps` <- `_fps_reference`).
+    Public replacement: a testing.reference_neighbour_ops() context manager."""
+    from geoadapt_jax.ops import neighbors, sampling
+
+    neighbors._knn = neighbors._knn_reference_jit
+    sampling._fps = sampling._fps_reference
+
+
+def voxel_downsample(xyz, mask, voxel_size, reduce="segment"):
+    """`ops.voxel_downsample` without its checks, with the choice of in-jit reduction ("segment":
+    the library's; "scan": the segmented scan it measured against) (`voxel._voxel_downsample`).
+    Public replacement: testing.voxel_downsample(..., reduce=)."""
+    from geoadapt_jax.ops import voxel
+
+    return voxel._voxel_downsample(xyz, mask, voxel_size, reduce=reduce)
+
+
+# ------------------------------------------------------------------------------ loop-closure index
+def verify_reference(*args, **kwargs):
+    """The index's verification before the GCC fast path: the direct vmap of the one-pair functions
+    (`index._verify_reference`). Public replacement: testing.verify_candidates_reference."""
+    from geoadapt_jax import index
+
+    return index._verify_reference(*args, **kwargs)
+
+
+def index_append(idx, *arrays):
+    """Stores already-encoded rows in a LoopClosureIndex (`LoopClosureIndex._append`).
+    Public replacement: LoopClosureIndex.add_encoded (or a testing helper)."""
+    return idx._append(*arrays)
+
+
+def index_retrieve(idx, desc, timestamp, k):
+    """The index's brute-force L2 top-k of a descriptor (`LoopClosureIndex._retrieve`).
+    Public replacement: LoopClosureIndex.retrieve."""
+    return idx._retrieve(desc, timestamp, k)
+
+
+def index_store_encoded(idx, enc, timestamp):
+    """Stores one encoded scan with its odometry step (`LoopClosureIndex._store_encoded`).
+    Public replacement: LoopClosureIndex.add_encoded."""
+    return idx._store_encoded(enc, timestamp)
+
+
+def index_drop_last(idx) -> None:
+    """Forgets the last stored row again (`LoopClosureIndex._store.size -= 1`).
+    Public replacement: a testing helper (the index has no public removal)."""
+    idx._store.size -= 1
