@@ -24,5 +24,11 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -q
 
+# Every benchmark at its smallest sizes (`--smoke`: checks that they run, measures nothing), then
+# benchmarks/RESULTS.md from the recorded tables. Measuring: python -m benchmarks.<topic> ... --write.
+bench: $(STAMP)
+	$(PY) -m pytest -q -m slow tests/test_benchmark_smoke.py
+	$(PY) -m benchmarks.assemble_results
+
 clean:
 	rm -rf $(VENV) workdir .pytest_cache

@@ -1,10 +1,15 @@
 """Writes benchmarks/RESULTS.md from the per-topic tables in benchmarks/results/*.md.
 
-Each benchmark script writes (or its author pastes) its table with the command that reproduces
-it into benchmarks/results/<topic>.md; this joins them in a fixed order.
+Each benchmark writes its table with the command that reproduces it into
+benchmarks/results/<topic>.md (`--write`, `harness.write_table`), or its author pastes it there;
+this joins them in a fixed order.
+
+    .venv/bin/python -m benchmarks.assemble_results
 """
 
 import pathlib
+
+from geoadapt_jax import atomic
 
 ORDER = ["voxel_pad", "data_loading", "synthetic", "revisit_changes", "train_throughput", "train_profile", "gcc_throughput", "gcc_floor",
          "pseudo_labels", "pseudo_label_scale", "distributed", "index_latency", "demo", "kitti_bev",
@@ -16,7 +21,7 @@ says otherwise. Each table states the command that reproduces it and compares ag
 baseline measured in the same run, because timings on these machines are noisy; many were
 taken while other jobs loaded the same two cores, which each table notes.
 
-Regenerate this file with `python benchmarks/assemble_results.py`.
+Regenerate this file with `python -m benchmarks.assemble_results`.
 """
 
 
@@ -27,7 +32,7 @@ def main():
     body = [HEADER]
     for n in names:
         body.append(parts[n].read_text().strip() + "\n")
-    (here / "RESULTS.md").write_text("\n".join(body))
+    atomic.write_text(here / "RESULTS.md", "\n".join(body))
 
 
 if __name__ == "__main__":

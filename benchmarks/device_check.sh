@@ -10,9 +10,9 @@
 # Steps, each in its own processes under its own time limit (a step that fails or runs out of
 # time is reported as such and the next one runs):
 #   tests    the fast test subset: GCC, pseudo-labels, models, losses, train steps (not slow)
-#   gcc      benchmarks/gcc_throughput.py, N = 128 .. 4096 (CPU: 128, 256), 10 iterations
-#   train    benchmarks/train_throughput.py, train step at 4,096 points, 8 tuples (CPU: 1,024)
-#   pseudo   benchmarks/pseudo_label_scale.py, demo model, 40,000 clouds, K = 50 (CPU: 2,000)
+#   gcc      python -m benchmarks.gcc throughput, N = 128 .. 4096 (CPU: 128, 256), 10 iterations
+#   train    python -m benchmarks.train throughput, train step at 4,096 points, 8 tuples (CPU: 1,024)
+#   pseudo   python -m benchmarks.pseudo_labels scale, demo model, 40,000 clouds, K = 50 (CPU: 2,000)
 #   stages   the demo's stages on the smoke worlds at the real configs' sizes for a few steps
 #            (benchmarks/device_check_config.py; CPU: its 1,024-point variant)
 # Peak device memory per step: every Python process of the step appends its peak to a file
@@ -47,9 +47,9 @@ fi
 
 declare -A CMD
 CMD[tests]="$PY -m pytest -q -m 'not slow' -p no:cacheprovider $TESTS"
-CMD[gcc]="$PY benchmarks/gcc_throughput.py --sizes $GCC_SIZES --iters 10 --tables main --torch-max-n 0"
-CMD[train]="$PY benchmarks/train_throughput.py --points $TRAIN_POINTS --tuples 8 --steps $TRAIN_STEPS --no-reference"
-CMD[pseudo]="$PY benchmarks/pseudo_label_scale.py --clouds $CLOUDS --k 50 --models demo"
+CMD[gcc]="$PY -m benchmarks.gcc throughput --sizes $GCC_SIZES --iters 10 --tables main --torch-max-n 0"
+CMD[train]="$PY -m benchmarks.train throughput --points $TRAIN_POINTS --tuples 8 --steps $TRAIN_STEPS --no-reference"
+CMD[pseudo]="$PY -m benchmarks.pseudo_labels scale --clouds $CLOUDS --k 50 --models demo"
 CMD[stages]="rm -rf '$OUT/stages_workdir' && $PY -m experiments.run --config=$STAGES_CFG --workdir='$OUT/stages_workdir'"
 
 # The tests pin JAX to the CPU unless told otherwise (tests/conftest.py): on an accelerator,
@@ -80,4 +80,4 @@ for entry in "${LIMITS[@]}"; do
 done
 [[ -n "${DEVICE_CHECK_DRY_RUN:-}" ]] && exit 0
 
-$PY benchmarks/device_check_table.py "$OUT" "$MODE" | tee "$OUT/table.md"
+$PY -m benchmarks.device_check_table "$OUT" "$MODE" | tee "$OUT/table.md"

@@ -1,6 +1,6 @@
 """The one table of benchmarks/device_check.sh, from the files its steps left in OUT_DIR.
 
-    .venv/bin/python benchmarks/device_check_table.py OUT_DIR MODE
+    .venv/bin/python -m benchmarks.device_check_table OUT_DIR MODE
 
 Reads OUT_DIR/steps.tsv (step, exit status, start and end epoch seconds, limit), each step's
 log (OUT_DIR/<step>.log) for its headline number, and OUT_DIR/<step>.peaks (one JSON line per
@@ -82,5 +82,5 @@ def table(out_dir: str, mode: str) -> str:
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
-        raise SystemExit("usage: device_check_table.py OUT_DIR MODE")
+        raise SystemExit("usage: python -m benchmarks.device_check_table OUT_DIR MODE")
     print(table(sys.argv[1], sys.argv[2]))

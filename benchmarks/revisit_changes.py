@@ -8,12 +8,13 @@ and evaluates ScanContext on the raw clouds as that stage does (`eval.scancontex
 from the config). The "vehicles" group adds nothing to the forest (it changes the urban and
 campus worlds), so it is measured on the urban HDL-64E world only when asked (--urban).
 
-  .venv/bin/python benchmarks/revisit_changes.py                       # demo size, 4 x 500 scans
-  .venv/bin/python benchmarks/revisit_changes.py --scans-per-run 250 --settings v1,realistic
-  .venv/bin/python benchmarks/revisit_changes.py --out benchmarks/results/revisit_changes.md
+  .venv/bin/python -m benchmarks.revisit_changes                       # demo size, 4 x 500 scans
+  .venv/bin/python -m benchmarks.revisit_changes --scans-per-run 250 --settings v1,realistic
+  .venv/bin/python -m benchmarks.revisit_changes --write     # into benchmarks/results/revisit_changes.md
+  .venv/bin/python -m benchmarks.revisit_changes --smoke     # 2 runs x 12 scans, v1 only (checks it runs)
 
-Prints a markdown table (and writes it with --out). Several minutes per setting at demo size on
-a 2-core CPU (generation is most of it).
+Prints a markdown table (and records it with --write). Several minutes per setting at demo size
+on a 2-core CPU (generation is most of it).
 """
 
 from __future__ import annotations
@@ -26,15 +27,13 @@ import time
 
 import numpy as np
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from experiments.synthetic_urban_to_forest import get_config  # noqa: E402
-from geoadapt_jax import eval as ev  # noqa: E402
-from geoadapt_jax.data import load_synthetic  # noqa: E402
-from geoadapt_jax.data.synthetic import REVISIT_GROUPS, generate_dataset  # noqa: E402
-from geoadapt_jax.pipeline import eval_protocol  # noqa: E402
-from geoadapt_jax.train.config import resolve  # noqa: E402
+from benchmarks import harness
+from experiments.synthetic_urban_to_forest import get_config
+from geoadapt_jax import eval as ev
+from geoadapt_jax.data import load_synthetic
+from geoadapt_jax.data.synthetic import REVISIT_GROUPS, generate_dataset
+from geoadapt_jax.pipeline import eval_protocol
+from geoadapt_jax.train.config import resolve
 
 SETTINGS = ("v1",) + tuple(g for g in REVISIT_GROUPS if g != "vehicles") + ("realistic",)
 
@@ -66,8 +65,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--urban", action="store_true", help="also the urban HDL-64E world (v1, vehicles, realistic)")
     ap.add_argument("--keep", default=None, help="generate into this folder (kept) instead of a temporary one")
-    ap.add_argument("--out", default=None, help="write the markdown table here")
+    harness.add_write_flag(ap)
+    ap.add_argument("--smoke", action="store_true", help="2 runs x 12 scans, v1 only (checks that it runs)")
     a = ap.parse_args(argv)
+    cmd = harness.command("benchmarks.revisit_changes", argv)
+    if a.smoke:
+        a.runs, a.scans_per_run, a.settings, a.urban = 2, 12, "v1", False
     config = get_config()
     cases = [("forest", "vlp16", s) for s in a.settings.split(",") if s]
     if a.urban:
@@ -95,10 +98,8 @@ def main(argv=None) -> int:
                      f"{r['pair_min']:.1f}-{r['pair_max']:.1f} | {r['queries']} |")
     table = "\n".join(lines)
     print(table)
-    if a.out:
-        from geoadapt_jax import atomic
-
-        atomic.write_bytes(pathlib.Path(a.out), (table + "\n").encode())
+    if a.write:
+        harness.write_table("revisit_changes", "revisit_changes", table, cmd)
     return 0
 
 

@@ -12,8 +12,8 @@ from _paths import REPO_ROOT
 
 SCRIPT = REPO_ROOT / "benchmarks" / "device_check.sh"
 HOOK = REPO_ROOT / "benchmarks" / "device_check_hook"
-sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
-import device_check_table as dct  # noqa: E402
+sys.path.insert(0, str(REPO_ROOT))  # the repository's benchmarks package, ahead of any installed one
+from benchmarks import device_check_table as dct  # noqa: E402
 
 
 def _run(out, env_extra, timeout=120):

@@ -1,5 +1,5 @@
 """Pseudo-labelling at scale: the blocked first-index argmin of the matching, concurrent scoring
-calls, the time split, and the helpers of benchmarks/pseudo_label_scale.py."""
+calls, the time split, and the helpers of `python -m benchmarks.pseudo_labels scale`."""
 
 import re
 import sys
@@ -14,8 +14,8 @@ from geoadapt_jax import gcc
 from geoadapt_jax import pseudo_labels as pl
 from geoadapt_jax.gcc import batched
 
-sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
-import pseudo_label_scale as bench  # noqa: E402
+sys.path.insert(0, str(REPO_ROOT))  # the repository's benchmarks package, ahead of any installed one
+from benchmarks import pseudo_labels as bench  # noqa: E402
 
 
 def _tied(rng, shape):

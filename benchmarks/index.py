@@ -1,17 +1,18 @@
-"""Loop-closure index latency: add and query (GCC verification of the top-k included) per scan,
-before and after the false-closure guards.
+"""Loop-closure index benchmarks: add and query latency per scan (GCC verification of the top-k
+included), before and after the false-closure guards.
 
-  .venv/bin/python benchmarks/index_latency.py [--sizes 100 1000 5000] [--queries 10] [--top-k 20]
+  .venv/bin/python -m benchmarks.index latency [--sizes 100 1000 5000] [--queries 10] [--top-k 20] [--write]
+  .venv/bin/python -m benchmarks.index latency --smoke          # the smallest sizes (checks that it runs)
 
 Model: ModelConfig.demo() (1024 points, 16-d local features, 256-d descriptor), randomly
 initialised (latency does not depend on the weights); GCC: GCCConfig() defaults (256
 correspondences). The index is filled to each size with copies of encoded random clouds
-(`_append`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
+(`_internals.index_append`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
 L2 retrieval of the top-k without verification (numpy), to show what verification costs.
 
 Three settings of the same index, measured on the same stored scans:
   previous path: as "before", with the verification the index ran before the guards (the direct
-          vmap of the one-pair GCC functions, `index._verify_reference`);
+          vmap of the one-pair GCC functions, `_internals.verify_reference`);
   before: `GuardConfig.off()`, no ICP (beta alone decides, what the index did before the guards),
           on the GCC's shared-query fast path (`gcc.verify`) the index uses now;
   after:  `GuardConfig()` (every guard on) with ICP, and the measuring floor at 0 so that every
@@ -27,11 +28,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import resource
-import time
 
 import jax
 import numpy as np
+
+from benchmarks import _internals, harness
 
 from geoadapt_jax.checkpoints import Bundle
 from geoadapt_jax.data import PreprocessConfig
@@ -49,16 +50,12 @@ def _scan(rng, n=20000):
 
 
 def _ms(fn, reps):
-    fn()  # compile / warm
-    t = time.perf_counter()
-    for _ in range(reps):
-        fn()
-    return 1e3 * (time.perf_counter() - t) / reps
+    return 1e3 * harness.mean_time(fn, reps)  # after one call that compiles / warms
 
 
 @contextlib.contextmanager
 def _previous_path():
-    ref = jax.jit(index_lib._verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))
+    ref = jax.jit(_internals.verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))
     fast = index_lib.measure_candidates
     index_lib.measure_candidates = lambda *a, gcc_cfg, reg_cfg: ref(*a, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
     try:
@@ -80,12 +77,7 @@ def _records(n_queries, top_k, rng):
     return out
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
-    ap.add_argument("--queries", type=int, default=10)
-    ap.add_argument("--top-k", type=int, default=20)
-    args = ap.parse_args()
+def latency(args):
     mc = ModelConfig.demo()
     pc = PreprocessConfig.for_dataset("synthetic", num_points=mc.num_points)
     gc = GCCConfig()
@@ -107,11 +99,11 @@ def main():
                       np.repeat(e[1][None], k, 0), np.repeat(e[2][None], k, 0), np.repeat(e[3][None], k, 0),
                       np.arange(len(before), len(before) + k, dtype=np.float64))
             for idx in (previous, before, after):
-                idx._append(*arrays)
+                _internals.index_append(idx, *arrays)
         q = scans[0]
         encode_ms = _ms(lambda: before.encode(q, 0), args.queries)
         desc = enc[0][0]
-        l2_ms = _ms(lambda: before._retrieve(desc, None, args.top_k), args.queries * 10)
+        l2_ms = _ms(lambda: _internals.index_retrieve(before, desc, None, args.top_k), args.queries * 10)
         recs = _records(size, args.top_k, rng)
         odo = after.odometry
         odo = odo._replace(ok=np.ones_like(odo.ok))
@@ -126,24 +118,55 @@ def main():
             # add: the odometry step against the last stored scan (a copy of another cloud), then
             # the row is dropped again so that every size is measured on the same stored scans.
             e1 = enc[1]
+            t_next = float(idx.timestamps[-1]) + 0.1  # the same for every call: each drops its row again
 
             def add_once():
-                idx._store_encoded(e1, float(idx._store.timestamps[len(idx) - 1]) + 0.1)
-                idx._store.size -= 1
+                _internals.index_store_encoded(idx, e1, t_next)
+                _internals.index_drop_last(idx)
 
             add_ms = _ms(add_once, args.queries)
             g = idx.guards
             decide_ms = _ms(lambda: decide(recs, 0.95, g, odo if g.consistency else None), 2)
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            peak = harness.maxrss_mib()
             rows.append((size, name, encode_ms, query_ms, l2_ms, query_ms - encode_ms - l2_ms, add_ms, decide_ms, peak))
             print(f"size {size} {name}: encode {encode_ms:.1f} ms, query {query_ms:.1f} ms, L2 top-{args.top_k} {l2_ms:.3f} ms, "
                   f"add {add_ms:.1f} ms, decide {decide_ms:.1f} ms, peak RSS {peak:.0f} MiB", flush=True)
-    print(f"\n| index size | guards | encode ms/scan | query ms/scan (verification of top-{args.top_k}, and in 'after' ICP + "
+    lines = [f"| index size | guards | encode ms/scan | query ms/scan (verification of top-{args.top_k}, and in 'after' ICP + "
           f"fitness of all {args.top_k}) | brute-force L2 top-{args.top_k} ms | verification ms (query - encode - L2) | "
-          f"add ms/scan (after: + odometry ICP) | decide ms over {args.top_k} records x size | peak RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for size, name, e, qm, l2, v, add, dec, peak in rows:
-        print(f"| {size} | {name} | {e:.1f} | {qm:.1f} | {l2:.3f} | {v:.1f} | {add:.1f} | {dec:.1f} | {peak:.0f} |")
+          f"add ms/scan (after: + odometry ICP) | decide ms over {args.top_k} records x size | peak RSS MiB |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {size} | {name} | {e:.1f} | {qm:.1f} | {l2:.3f} | {v:.1f} | {add:.1f} | {dec:.1f} | {peak:.0f} |"
+              for size, name, e, qm, l2, v, add, dec, peak in rows]
+    text = "\n".join(lines)
+    print("\n" + text)
+    if args.write:
+        harness.write_table("index_latency", "latency", text, args.cmd)
+    return rows
+
+
+
+SMOKE = {"latency": dict(sizes=[8], queries=1, top_k=4)}
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.index", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="measurement", required=True)
+    p = sub.add_parser("latency", help="add, query and decide per scan, before and after the guards")
+    p.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
+    p.add_argument("--queries", type=int, default=10)
+    p.add_argument("--top-k", type=int, default=20)
+    p.set_defaults(run=latency)
+    harness.add_write_flag(p)
+    p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
+    return ap
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
+    args.cmd = harness.command("benchmarks.index", argv)
+    if args.smoke:
+        vars(args).update(SMOKE[args.measurement])
+    return args.run(args)
 
 
 if __name__ == "__main__":
