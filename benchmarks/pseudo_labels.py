@@ -362,7 +362,7 @@ def options(args):
     options = ["default"] + [o for o in args.options.split(",") if o]
     for o in options:
         if o not in OPTIONS:
-            raise SystemExit(f"pseudo_label_options: unknown option {o!r}; expected some of {sorted(OPTIONS)}")
+            raise SystemExit(f"pseudo_labels options: unknown option {o!r}; expected some of {sorted(OPTIONS)}")
     ref_pos, ref_neg = _pairs(ref, "positive"), _pairs(ref, "negative")
     cand = set(zip(np.repeat(ref.anchors, k).tolist(), ref.candidates.reshape(-1).tolist()))
     mutual = np.mean([(b, a) in cand for a, b in cand])

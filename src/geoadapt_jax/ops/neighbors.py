@@ -11,7 +11,7 @@ vectorises, instead of a reduction over a trailing axis of length 3), and everyt
 TopK kernel (see `_knn_block`): validity comes from the selected values (padded points carry
 the largest float) rather than from a gather of the mask. On the encoder's [256, 1024] query
 under a batch vmap this is ~30x faster than the first implementation, `_knn_reference` (see
-benchmarks/train_throughput.py).
+`python -m benchmarks.train throughput`).
 """
 
 from __future__ import annotations

@@ -107,7 +107,7 @@ def voxel_downsample(xyz: jax.Array, mask: jax.Array, voxel_size) -> tuple[jax.A
     beyond it are clamped into the edge voxel. Implementation: one multi-key sort, then a
     segment_sum over the already sorted voxel runs. The alternative reduction without any
     scatter (a segmented associative scan, ``reduce="scan"``) measured no faster on CPU and
-    compiles ~4x slower (benchmarks/voxel_pad.py), so it is kept only as a private option.
+    compiles ~4x slower (`python -m benchmarks.data voxel-pad`), so it is kept only as a private option.
     """
     xyz = jnp.asarray(xyz)
     mask = jnp.asarray(mask)

@@ -14,7 +14,7 @@ A sector with more overlapping primitives than `per_sector` (or a scan with more
 bounds how far a ray's answer is certain; returns beyond that bound are dropped (counted in
 `uncertain`) instead of letting rays pass through culled objects. So every return is exact, the
 same as the un-culled cast (`ScanCaster.cast(..., brute=True)`, also the baseline of
-`benchmarks/synthetic_generation.py`); small buffers shorten the range instead.
+`python -m benchmarks.data synthetic`); small buffers shorten the range instead.
 
 Geometry runs in a sensor-centred, world-aligned frame (primitive centres minus the sensor
 position, in float64 on the host) so float32 keeps millimetre precision kilometres from the
