@@ -6,4 +6,7 @@
 tables they write into benchmarks/results/<topic>.md); `benchmarks._internals` is the one module
 that reaches into the library's private names. `python -m benchmarks.assemble_results` joins the
 recorded tables into benchmarks/RESULTS.md.
+
+Run from the repository root: `python -m` puts it first on sys.path, ahead of an unrelated
+top-level `benchmarks` package that some installed distributions (dash) ship.
 """

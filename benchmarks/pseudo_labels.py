@@ -277,17 +277,13 @@ def scale(args):
                 print(table([b]).splitlines()[-1], flush=True)
         cur = [r for r in rows if r["model"] == m and not r["previous"]]
         exps[m] = growth_exponent([r["clouds"] for r in cur], [r["wall_s"] for r in cur])
-    pq = None
-    if args.per_query:
-        from benchmarks import gcc as gcc_bench
-
-        pq = harness.isolated(gcc_bench.per_query_rates, rounds=args.per_query)
     body = [table(rows), ""]
     body.append("Growth exponent z of wall ~ S^z (least squares over the sizes): "
                 + ", ".join(f"{m} {z:.3f}" for m, z in exps.items()) + ".")
-    if pq:
+    if args.per_query:  # `benchmarks.gcc per-query`, in its own process like every row
         from benchmarks import gcc as gcc_bench
 
+        pq = harness.isolated(gcc_bench.per_query_rates, rounds=args.per_query)
         body.append("")
         body.append(gcc_bench.per_query_text(pq))
     text = "\n".join(body)
