@@ -219,27 +219,24 @@ def cmd_evaluate(args) -> int:
 
 # ----------------------------------------------------------------------------- adapt
 def adapt_config(bundle, args):
-    """The experiment-config view `pipeline.pseudo_label_stage` / `adapt_stage` read."""
-    import ml_collections
+    """The experiment-config view `pipeline.pseudo_label_stage` / `adapt_stage` read: the typed
+    "pseudo" and "adapt" sections from the arguments (defaults and checks of train.config), the
+    bundle's model and preprocessing (for both domains), default augmentation."""
+    from geoadapt_jax.data.augment import AugmentConfig
+    from geoadapt_jax.train import config as tc
 
-    c = ml_collections.ConfigDict()
-    c.seed = int(args.seed)
-    c.embed_batch = int(args.batch_size)
-    c.model = bundle.model_cfg.to_dict()
-    c.preprocess = ml_collections.ConfigDict({"target": dataclasses.asdict(bundle.preprocess_cfg),
-                                              "source": dataclasses.asdict(bundle.preprocess_cfg)})
-    c.augment = ml_collections.ConfigDict(dict(enabled=True))
-    c.pretrain = ml_collections.ConfigDict()
-    c.gcc = ml_collections.ConfigDict()
-    c.pseudo = ml_collections.ConfigDict(dict(k=int(args.k), alpha_pos=float(args.alpha_pos), alpha_neg=float(args.alpha_neg),
-                                              pair_chunk=int(args.pair_chunk),
-                                              negatives=str(getattr(args, "negatives", "listed"))))
+    pseudo = tc.typed_section({"pseudo": dict(k=int(args.k), alpha_pos=float(args.alpha_pos),
+                                              alpha_neg=float(args.alpha_neg), pair_chunk=int(args.pair_chunk),
+                                              negatives=str(getattr(args, "negatives", "listed")))}, "pseudo")
     adapt = dict(epochs=int(args.epochs), lr=float(args.lr), decay_epochs=tuple(int(e) for e in args.decay_epochs),
                  tuples_per_batch=int(args.tuples_per_batch), seed=int(args.seed))
     if args.steps_per_epoch is not None:
         adapt["steps_per_epoch"] = int(args.steps_per_epoch)
-    c.adapt = ml_collections.ConfigDict(adapt)
-    return c
+    stage = tc.AdaptStageConfig(tc.typed_section({"adapt": adapt}, "adapt"), bundle.model_cfg, bundle.preprocess_cfg,
+                                AugmentConfig())
+    return tc.experiment_config(seed=int(args.seed), embed_batch=int(args.batch_size), model=stage.model,
+                                preprocess={"target": stage.preprocess, "source": stage.preprocess},
+                                augment=stage.augment, pseudo=pseudo, adapt=stage.adapt)
 
 
 def cmd_adapt(args) -> int:

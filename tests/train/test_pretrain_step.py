@@ -9,8 +9,7 @@ import optax
 
 from geoadapt_jax.models import LOCAL_DECODER, ModelConfig, init_model
 from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step, make_train_step, pretrain_loss
-from geoadapt_jax.train.adapt import local_decoder_frozen
-from geoadapt_jax.train.pretrain import make_optimizer
+from geoadapt_jax.train.optim import local_decoder_frozen, make_optimizer
 
 CFG = dataclasses.replace(ModelConfig.tiny(num_points=64), local_normalize=False)
 STEP = StepConfig(margin=0.5, num_neg=32, neg_exclude_radius=0.3)

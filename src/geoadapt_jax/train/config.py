@@ -8,6 +8,13 @@ nowhere else. ``experiments/common.py`` builds its sections from this table (so 
 ``config.json`` lists every field with the value the stage used) and overrides only what the
 paper's experiments choose differently.
 
+The train stages take typed, frozen configs built once from an experiment config and validated
+(:func:`pretrain_stage_config`, :func:`gcc_stage_config`, :func:`adapt_stage_config`, or all
+three with :func:`stage_configs`); each holds its section typed (:class:`PretrainSection`, ...,
+fields and order as ``DEFAULTS``, values as the config gives them) plus the model,
+preprocessing and augmentation configs the stage reads. :func:`experiment_config` renders typed
+sections back as the ConfigDict view an experiment config is.
+
 Sections and who reads them:
   pretrain  train.pretrain.run_pretrain         source pre-training (schedule, losses, ICP correspondences)
   gcc       train.gcc_stage.run_gcc_training    the GCC's training loop (the GCCConfig fields of the
@@ -24,16 +31,35 @@ The dataclass-typed sections (model, preprocess, augment) keep their defaults in
 from __future__ import annotations
 
 import copy
-from typing import Any
+import dataclasses
+from typing import Any, Optional
 
 __all__ = [
     "DEFAULTS",
+    "AdaptSection",
+    "AdaptStageConfig",
+    "GCCStageConfig",
+    "GCCTrainSection",
+    "PretrainSection",
+    "PretrainStageConfig",
+    "PseudoSection",
+    "SECTION_TYPES",
+    "adapt_stage_config",
     "augment_config_of",
+    "check_preprocess",
+    "experiment_config",
+    "gcc_model_config_of",
+    "gcc_stage_config",
     "merged",
     "model_config_of",
+    "plain",
     "preprocess_config_of",
+    "preprocess_section",
+    "pretrain_stage_config",
     "resolve",
     "section",
+    "stage_configs",
+    "typed_section",
 ]
 
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -96,9 +122,14 @@ def section(config, name: str):
         return None
 
 
+def plain(sec) -> dict:
+    """A config section (ConfigDict, dict or None) as a plain dict (None: empty)."""
+    return {} if sec is None else dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
+
+
 def merged(sec, defaults: dict) -> dict:
     """A config section (ConfigDict, dict or None) over ``defaults``; unknown keys are an error."""
-    d = {} if sec is None else dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
+    d = plain(sec)
     unknown = sorted(set(d) - set(defaults))
     if unknown:
         raise ValueError(f"unknown config fields {unknown}; known: {sorted(defaults)}")
@@ -115,11 +146,9 @@ def resolve(config, name: str) -> dict:
         raise KeyError(f"no defaults for config section {name!r}; sections: {sorted(DEFAULTS)}")
     sec = section(config, name)
     if name == "gcc" and sec is not None:
-        import dataclasses
-
         from geoadapt_jax.gcc import GCCConfig
 
-        d = dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
+        d = plain(sec)
         model_keys = {f.name for f in dataclasses.fields(GCCConfig)}
         sec = {k: v for k, v in d.items() if k not in model_keys}
     try:
@@ -136,18 +165,33 @@ def model_config_of(config):
     return ModelConfig.from_config(sec) if sec else ModelConfig.demo()
 
 
-def preprocess_config_of(config, model_cfg, dataset_name: str = "synthetic"):
-    """data.PreprocessConfig of the config's "preprocess" section (the dataset's preset where it
-    has none); its num_points must equal the model's."""
-    from geoadapt_jax.data.preprocess import PreprocessConfig
-
+def preprocess_section(config, domain: str | None = None):
+    """The config's "preprocess" section; an experiment config's holds one per domain
+    ({"source": ..., "target": ...}) and ``domain`` picks one (a section without those keys is
+    already one domain's and is returned as it is)."""
     sec = section(config, "preprocess")
-    pc = PreprocessConfig.from_config(sec) if sec else PreprocessConfig.for_dataset(dataset_name)
+    if domain is not None and sec is not None and ("source" in sec or "target" in sec):
+        return sec[domain] if domain in sec else None
+    return sec
+
+
+def check_preprocess(pc, model_cfg):
+    """``pc`` (a data.PreprocessConfig), after checking that its num_points equals the model's."""
     if pc.num_points != model_cfg.num_points:
         raise ValueError(
             f"config: preprocess.num_points ({pc.num_points}) must equal model.num_points ({model_cfg.num_points})"
         )
     return pc
+
+
+def preprocess_config_of(config, model_cfg, dataset_name: str = "synthetic", domain: str | None = None):
+    """data.PreprocessConfig of the config's "preprocess" section (the dataset's preset where it
+    has none; ``domain``: see :func:`preprocess_section`); its num_points must equal the model's."""
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+
+    sec = preprocess_section(config, domain)
+    pc = PreprocessConfig.from_config(sec) if sec else PreprocessConfig.for_dataset(dataset_name)
+    return check_preprocess(pc, model_cfg)
 
 
 def augment_config_of(config):
@@ -157,7 +201,218 @@ def augment_config_of(config):
     sec = section(config, "augment")
     if sec is None:
         return AugmentConfig()
-    d = dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
+    d = plain(sec)
     if d.pop("enabled", True) is False:
         return None
     return AugmentConfig(**d)
+
+
+# ----------------------------------------------------------------------------------------------
+# Typed sections and stage configs. A section's fields are DEFAULTS[name]'s, in its order, and
+# have no defaults of their own (the table is the one place of them): build one with
+# typed_section (which fills and validates) or pass every field. Values are kept as the config
+# gives them, so a run records in its config.json exactly what it read.
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainSection:
+    """The "pretrain" section (source pre-training; see train.pretrain for the fields)."""
+
+    epochs: int
+    lr: float
+    decay_epochs: tuple
+    decay_factor: float
+    weight_decay: float
+    tuples_per_batch: int
+    steps_per_epoch: Optional[int]
+    margin: float
+    m_p: float
+    m_n: float
+    lambda_n: float
+    local_weight: float
+    num_corr: int
+    num_neg: int
+    neg_exclude_radius: float
+    corr_max_dist: float
+    corr_icp: bool
+    corr_icp_dist: float
+    corr_icp_iters: int
+    pos_radius: float
+    neg_radius: float
+    val_radius: float
+    seed: int
+    keep_checkpoints: int
+    log_every: int
+    val_max_queries: Optional[int]
+
+
+@dataclasses.dataclass(frozen=True)
+class GCCTrainSection:
+    """The training-loop fields of the "gcc" section (the classifier's own are gcc.GCCConfig's)."""
+
+    epochs: int
+    lr: float
+    schedule: str
+    optimizer: str
+    batch_pairs: int
+    pairs_per_anchor: int
+    max_anchors: Optional[int]
+    val_fraction: float
+    pos_radius: float
+    neg_radius: float
+    embed_batch: int
+    profile_chunk: int
+    candidates: Optional[int]
+    context_neg_radius: float
+    seed: int
+    keep_checkpoints: int
+
+    def __post_init__(self):
+        if self.schedule not in ("cosine", "constant") or self.optimizer not in ("adam", "sgd"):
+            raise ValueError(f"gcc: schedule must be cosine|constant and optimizer adam|sgd, got {self.schedule!r}, "
+                             f"{self.optimizer!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PseudoSection:
+    """The "pseudo" section: K, alpha_pos / alpha_neg, pair_chunk, the negatives rule."""
+
+    k: int
+    alpha_pos: float
+    alpha_neg: float
+    pair_chunk: int
+    negatives: str
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptSection:
+    """The "adapt" section (target re-training; see train.adapt for the fields)."""
+
+    epochs: int
+    lr: float
+    decay_epochs: tuple
+    decay_factor: float
+    weight_decay: float
+    tuples_per_batch: int
+    steps_per_epoch: Optional[int]
+    margin: float
+    seed: int
+    keep_checkpoints: int
+    log_every: int
+
+
+SECTION_TYPES: dict[str, type] = {
+    "pretrain": PretrainSection, "gcc": GCCTrainSection, "pseudo": PseudoSection, "adapt": AdaptSection,
+}
+for _name, _cls in SECTION_TYPES.items():  # the typed sections list exactly the table's fields
+    assert [f.name for f in dataclasses.fields(_cls)] == list(DEFAULTS[_name]), _name
+
+
+def typed_section(config, name: str):
+    """Section ``name`` of ``config`` (an experiment config, or {name: {...}}) as its dataclass,
+    defaults filled from ``DEFAULTS`` and unknown keys rejected (see :func:`resolve`)."""
+    return SECTION_TYPES[name](**resolve(config, name))
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainStageConfig:
+    """What train.pretrain.run_pretrain reads. preprocess: data.PreprocessConfig, or None for the
+    source dataset's preset; augment: data.AugmentConfig (applied on device) or None."""
+
+    pretrain: PretrainSection
+    model: Any  # models.ModelConfig
+    preprocess: Any = None
+    augment: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class GCCStageConfig:
+    """What train.gcc_stage.run_gcc_training reads: the loop's fields, the classifier
+    (gcc.GCCConfig), the pseudo-labelling section (K of the candidate sets, the thresholds its
+    precisions are reported at) and preprocess (None: the source dataset's preset; its
+    num_points is checked against the model the stage is given)."""
+
+    train: GCCTrainSection
+    gcc: Any  # gcc.GCCConfig
+    pseudo: PseudoSection
+    preprocess: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptStageConfig:
+    """What train.adapt.run_adapt reads; preprocess None: the target view's preset."""
+
+    adapt: AdaptSection
+    model: Any  # models.ModelConfig
+    preprocess: Any = None
+    augment: Any = None
+
+
+def _preprocess_of(config, domain, model_cfg=None):
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+
+    sec = preprocess_section(config, domain)
+    if not sec:
+        return None
+    pc = PreprocessConfig.from_config(sec)
+    return pc if model_cfg is None else check_preprocess(pc, model_cfg)
+
+
+def pretrain_stage_config(config, domain: str = "source") -> PretrainStageConfig:
+    """The pre-training stage's config from an experiment config (or a view of one)."""
+    if isinstance(config, PretrainStageConfig):
+        return config
+    sec = typed_section(config, "pretrain")
+    model_cfg = model_config_of(config)
+    return PretrainStageConfig(sec, model_cfg, _preprocess_of(config, domain, model_cfg), augment_config_of(config))
+
+
+def gcc_model_config_of(config):
+    """gcc.GCCConfig of the GCCConfig fields of the config's "gcc" section (defaults where none)."""
+    from geoadapt_jax import gcc
+
+    d = plain(section(config, "gcc"))
+    model_keys = {f.name for f in dataclasses.fields(gcc.GCCConfig)}
+    return gcc.from_config({k: v for k, v in d.items() if k in model_keys})
+
+
+def gcc_stage_config(config, domain: str = "source") -> GCCStageConfig:
+    """The GCC training stage's config from an experiment config (or a view of one)."""
+    if isinstance(config, GCCStageConfig):
+        return config
+    gcc_cfg = gcc_model_config_of(config)
+    return GCCStageConfig(typed_section(config, "gcc"), gcc_cfg, typed_section(config, "pseudo"),
+                          _preprocess_of(config, domain))
+
+
+def adapt_stage_config(config, domain: str = "target") -> AdaptStageConfig:
+    """The re-training stage's config from an experiment config (or a view of one)."""
+    if isinstance(config, AdaptStageConfig):
+        return config
+    sec = typed_section(config, "adapt")
+    model_cfg = model_config_of(config)
+    return AdaptStageConfig(sec, model_cfg, _preprocess_of(config, domain, model_cfg), augment_config_of(config))
+
+
+def stage_configs(config) -> dict:
+    """{"pretrain", "gcc", "adapt"}: each train stage's typed config from one experiment config
+    (pre-training and the GCC read the source's preprocessing, re-training the target's)."""
+    return {"pretrain": pretrain_stage_config(config), "gcc": gcc_stage_config(config),
+            "adapt": adapt_stage_config(config)}
+
+
+def _rendered(v):
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return v.to_dict() if hasattr(v, "to_dict") else dataclasses.asdict(v)
+    if isinstance(v, dict):
+        return {k: _rendered(x) for k, x in v.items()}
+    return v
+
+
+def experiment_config(**sections):
+    """An ml-collections ConfigDict holding ``sections`` as an experiment config does: typed
+    sections and configs (dataclasses) as their fields, dicts as they are, other values as top
+    fields (seed, embed_batch, ...). The builders above read it back to equal configs."""
+    import ml_collections
+
+    return ml_collections.ConfigDict({k: _rendered(v) for k, v in sections.items()})

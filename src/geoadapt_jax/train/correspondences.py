@@ -19,18 +19,24 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
+from geoadapt_jax.train.config import DEFAULTS
+
+_PRE = DEFAULTS["pretrain"]  # the defaults are the "pretrain" section's (num_corr, corr_*, seed)
+
 
 @dataclasses.dataclass(frozen=True)
 class CorrespondenceConfig:
     """num: C, pairs per cloud pair (fixed); max_dist: metres; icp: refine the pose;
-    icp_dist: ICP's max correspondence distance (m); icp_iters: ICP iterations; seed: subset choice."""
+    icp_dist: ICP's max correspondence distance (m); icp_iters: ICP iterations; seed: subset choice.
+    Defaults: the "pretrain" section's num_corr, corr_max_dist, corr_icp, corr_icp_dist,
+    corr_icp_iters and seed in train.config.DEFAULTS (pre-training builds it from its section)."""
 
-    num: int = 512
-    max_dist: float = 0.1
-    icp: bool = True
-    icp_dist: float = 0.2
-    icp_iters: int = 200
-    seed: int = 0
+    num: int = _PRE["num_corr"]
+    max_dist: float = _PRE["corr_max_dist"]
+    icp: bool = _PRE["corr_icp"]
+    icp_dist: float = _PRE["corr_icp_dist"]
+    icp_iters: int = _PRE["corr_icp_iters"]
+    seed: int = _PRE["seed"]
 
 
 def refine_icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, max_dist: float, iters: int) -> np.ndarray:
@@ -50,8 +56,9 @@ def refine_icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, max_dist: flo
 
 
 def find_correspondences(
-    xyz_a, mask_a, xyz_b, mask_b, T_ab, max_dist: float = 0.1, icp: bool = True, icp_dist: float = 0.2,
-    icp_iters: int = 200, num: int = 512, rng: np.random.Generator | int | None = None,
+    xyz_a, mask_a, xyz_b, mask_b, T_ab, max_dist: float = _PRE["corr_max_dist"], icp: bool = _PRE["corr_icp"],
+    icp_dist: float = _PRE["corr_icp_dist"], icp_iters: int = _PRE["corr_icp_iters"], num: int = _PRE["num_corr"],
+    rng: np.random.Generator | int | None = None,
 ):
     """Fixed-size correspondences between two padded clouds.
 

@@ -16,8 +16,12 @@ positive must be a revisit, not merely an overlapping scan), the rest left out; 
 `gcc.context_features` of each anchor's candidate set.
 
 Held-out pairs (anchors drawn aside before training) give the validation numbers in
-workdir/gcc_val.json; the MLP state is checkpointed per epoch under workdir/checkpoints/gcc and
-a rerun resumes from the newest checkpoint.
+workdir/gcc_val.json. The MLP trains on the shared loop (train.loop.run_epochs) with its own
+conventions: checkpoints under workdir/checkpoints/gcc numbered by epoch (`loop.EPOCH_NUMBERED`),
+one metrics line an epoch (the mean loss); a rerun resumes from the newest checkpoint.
+
+Config: `train.config.GCCStageConfig`, or an experiment config it is built from
+(`train.config.gcc_stage_config`; the loop's defaults are `train.config.DEFAULTS["gcc"]`).
 """
 
 from __future__ import annotations
@@ -31,25 +35,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from geoadapt_jax import atomic, faults, gcc, losses
-from geoadapt_jax.train.checkpoint import CheckpointManager
-from geoadapt_jax.train.metrics import MetricsWriter
-from geoadapt_jax.train.config import DEFAULTS, preprocess_config_of, resolve, section
+from geoadapt_jax import atomic, gcc, losses
+from geoadapt_jax.train.config import DEFAULTS, check_preprocess, gcc_model_config_of, gcc_stage_config, resolve
+from geoadapt_jax.train.loop import EPOCH_NUMBERED, run_epochs
 from geoadapt_jax.train.state import TrainState, create_train_state
 
-__all__ = ["GCC_TRAIN_DEFAULTS", "gcc_config_of", "make_gcc_train_step", "pair_metrics", "run_gcc_training"]
+__all__ = ["GCC_TRAIN_DEFAULTS", "ProfileBatcher", "gcc_config_of", "make_gcc_train_step", "pair_metrics",
+           "run_gcc_training"]
 
 # Training-loop fields of the config's "gcc" section; every other key must be a GCCConfig field.
 GCC_TRAIN_DEFAULTS = DEFAULTS["gcc"]  # the one table of defaults is train.config.DEFAULTS
 
 
 def gcc_config_of(config) -> tuple[gcc.GCCConfig, dict]:
-    """(GCCConfig, training fields) from the config's "gcc" section (None: all defaults)."""
-    sec = section(config, "gcc")
-    d = {} if sec is None else dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
-    model_keys = {f.name for f in dataclasses.fields(gcc.GCCConfig)}
-    train = resolve(config, "gcc")
-    return gcc.from_config({k: v for k, v in d.items() if k in model_keys}), train
+    """(GCCConfig, training fields as a dict) from the config's "gcc" section (None: all defaults)."""
+    return gcc_model_config_of(config), resolve(config, "gcc")
 
 
 def make_gcc_train_step(tx: optax.GradientTransformation, gcc_cfg: gcc.GCCConfig):
@@ -195,29 +195,37 @@ def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
     return feats.reshape(len(anchors) * k, -1), labels, kept
 
 
-def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: str, mesh=None):
-    """Train the GCC's MLP on a labelled source with the encoder frozen; returns its params.
+class ProfileBatcher:
+    """Batches of training rows for `loop.run_epochs`: epoch e visits the rows in the order of
+    default_rng([seed, e]), padded to whole batches of `batch_pairs` (padding rows invalid).
 
-    Args:
-      config: experiment ConfigDict; reads the "gcc" section (GCCConfig fields plus the
-        `GCC_TRAIN_DEFAULTS` fields) and "preprocess" (as pre-training does).
-      model_params, model_cfg: the pre-trained model (frozen; only its local features are used).
-      source_dataset: data.ScanDataset with poses; its "train" split is used when present.
-      workdir: checkpoints under workdir/checkpoints/gcc, validation in workdir/gcc_val.json,
-        one line per epoch in workdir/metrics.jsonl.
-      mesh: optional device mesh: the MLP state is replicated and each step's batch_pairs rows
-        are split over its devices (batch_pairs must be a multiple of the device count).
+    profiles: [P, W] float32 inputs of the MLP; labels: [P] float32 (1 = positive).
+    epoch(e) yields {"profiles" [B, W], "labels" [B], "valid" [B] bool} numpy batches.
     """
-    gcc_cfg, t = gcc_config_of(config)
-    pseudo = resolve(config, "pseudo")  # K of the candidate sets, and the thresholds reported
-    if t["schedule"] not in ("cosine", "constant") or t["optimizer"] not in ("adam", "sgd"):
-        raise ValueError(f"gcc: schedule must be cosine|constant and optimizer adam|sgd, got {t['schedule']!r}, {t['optimizer']!r}")
+
+    def __init__(self, profiles, labels, batch_pairs: int, seed: int):
+        self.profiles, self.labels = profiles, labels
+        self.batch_pairs, self.seed = int(batch_pairs), int(seed)
+
+    def __len__(self) -> int:
+        return -(-len(self.labels) // self.batch_pairs)
+
+    def epoch(self, epoch: int):
+        n, bs, steps = len(self.labels), self.batch_pairs, len(self)
+        order = np.random.default_rng([self.seed, epoch]).permutation(n)
+        order = np.concatenate([order, np.zeros(steps * bs - len(order), np.int64)])
+        valid = np.arange(steps * bs) < n
+        for s in range(steps):
+            sl = slice(s * bs, (s + 1) * bs)
+            yield {"profiles": self.profiles[order[sl]], "labels": self.labels[order[sl]], "valid": valid[sl]}
+
+
+def _training_rows(cfg, model_params, model_cfg, source_dataset, pre_cfg, timings, t0):
+    """(train_prof, val_prof, train_rows, val_rows, k): the MLP's inputs and (.., .., label) rows
+    of the training and held-out anchors; k: candidates per anchor (context "anchor"), else None."""
     from geoadapt_jax.data.mining import mine_pairs
 
-    os.makedirs(workdir, exist_ok=True)
-    timings = {}
-    t0 = time.perf_counter()
-    pre_cfg = preprocess_config_of(config, model_cfg, source_dataset.name)
+    t, gcc_cfg = dataclasses.asdict(cfg.train), cfg.gcc
     ds = source_dataset.subset("train") if "train" in source_dataset.splits else source_dataset
     labels = mine_pairs(ds.positions(), t["pos_radius"], t["neg_radius"], sequence=ds.sequence)
     rng = np.random.default_rng(t["seed"])
@@ -227,84 +235,104 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
         anchors = anchors[: int(t["max_anchors"])]
     n_val = int(round(len(anchors) * float(t["val_fraction"])))
     val_anchors, train_anchors = anchors[:n_val], anchors[n_val:]
-    if gcc_cfg.context == "anchor":
-        k = t["candidates"]
-        if k is None:
-            k = int(pseudo["k"])
-        x, y, keep = _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k)
-        cut = n_val * (x.shape[0] // max(len(anchors), 1))  # rows of the validation anchors come first
-        val_x, val_y, val_keep = x[:cut], y[:cut], keep[:cut]
-        train_x, train_y, train_keep = x[cut:], y[cut:], keep[cut:]
-        train_prof, val_prof = train_x[train_keep], (val_x[val_keep] if val_keep.any() else None)
-        train_rows = np.zeros((int(train_keep.sum()), 3), np.int64)
-        train_rows[:, 2] = train_y[train_keep]
-        val_rows = np.zeros((int(val_keep.sum()), 3), np.int64)
-        val_rows[:, 2] = val_y[val_keep]
-        timings["features_s"] = time.perf_counter() - t0
-        if len(train_rows) == 0 or not train_rows[:, 2].any():
-            raise ValueError(
-                f"run_gcc_training: no positive candidate among the top-{k} of {len(train_anchors)} anchors in "
-                f"{source_dataset.name!r}; check the pre-trained model and pos_radius={t['pos_radius']}"
-            )
-    else:
-        train_prof, val_prof, train_rows, val_rows = _paired_rows(
-            model_params, model_cfg, ds, labels, train_anchors, val_anchors, gcc_cfg, t, pre_cfg, rng, timings, t0,
-            source_dataset.name, len(anchors))
+    if gcc_cfg.context != "anchor":
+        return (*_paired_rows(model_params, model_cfg, ds, labels, train_anchors, val_anchors, gcc_cfg, t, pre_cfg,
+                              rng, timings, t0, source_dataset.name, len(anchors)), None)
+    k = t["candidates"]
+    if k is None:
+        k = int(cfg.pseudo.k)
+    x, y, keep = _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k)
+    cut = n_val * (x.shape[0] // max(len(anchors), 1))  # rows of the validation anchors come first
+    val_x, val_y, val_keep = x[:cut], y[:cut], keep[:cut]
+    train_x, train_y, train_keep = x[cut:], y[cut:], keep[cut:]
+    train_prof, val_prof = train_x[train_keep], (val_x[val_keep] if val_keep.any() else None)
+    train_rows = np.zeros((int(train_keep.sum()), 3), np.int64)
+    train_rows[:, 2] = train_y[train_keep]
+    val_rows = np.zeros((int(val_keep.sum()), 3), np.int64)
+    val_rows[:, 2] = val_y[val_keep]
+    timings["features_s"] = time.perf_counter() - t0
+    if len(train_rows) == 0 or not train_rows[:, 2].any():
+        raise ValueError(
+            f"run_gcc_training: no positive candidate among the top-{k} of {len(train_anchors)} anchors in "
+            f"{source_dataset.name!r}; check the pre-trained model and pos_radius={t['pos_radius']}"
+        )
+    return train_prof, val_prof, train_rows, val_rows, k
 
-    bs = int(t["batch_pairs"])
-    steps_per_epoch = -(-len(train_rows) // bs)
-    total = steps_per_epoch * int(t["epochs"])
-    lr = optax.cosine_decay_schedule(float(t["lr"]), max(total, 1)) if t["schedule"] == "cosine" else float(t["lr"])
-    tx = optax.adam(lr) if t["optimizer"] == "adam" else optax.sgd(lr, momentum=0.9)
-    key = jax.random.key(int(t["seed"]))
+
+def gcc_optimizer(t, steps_per_epoch: int) -> optax.GradientTransformation:
+    """Adam or SGD (momentum 0.9) at lr, cosine-decayed over the run's steps or constant."""
+    total = steps_per_epoch * int(t.epochs)
+    lr = optax.cosine_decay_schedule(float(t.lr), max(total, 1)) if t.schedule == "cosine" else float(t.lr)
+    return optax.adam(lr) if t.optimizer == "adam" else optax.sgd(lr, momentum=0.9)
+
+
+def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: str, mesh=None):
+    """Train the GCC's MLP on a labelled source with the encoder frozen; returns its params.
+
+    Args:
+      config: a train.config.GCCStageConfig, or an experiment config (a view of one) it is built
+        from: the "gcc" section (GCCConfig fields plus the `GCC_TRAIN_DEFAULTS` fields), "pseudo"
+        (K of the candidate sets, the reported thresholds) and "preprocess" (as pre-training).
+      model_params, model_cfg: the pre-trained model (frozen; only its local features are used).
+      source_dataset: data.ScanDataset with poses; its "train" split is used when present.
+      workdir: checkpoints under workdir/checkpoints/gcc, validation in workdir/gcc_val.json,
+        one line per epoch in workdir/metrics.jsonl.
+      mesh: optional device mesh: the MLP state is replicated and each step's batch_pairs rows
+        are split over its devices (batch_pairs must be a multiple of the device count).
+    """
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+
+    cfg = gcc_stage_config(config)
+    t, gcc_cfg, pseudo = cfg.train, cfg.gcc, cfg.pseudo
+    os.makedirs(workdir, exist_ok=True)
+    timings = {}
+    t0 = time.perf_counter()
+    pre_cfg = check_preprocess(cfg.preprocess or PreprocessConfig.for_dataset(source_dataset.name), model_cfg)
+    train_prof, val_prof, train_rows, val_rows, k = _training_rows(cfg, model_params, model_cfg, source_dataset,
+                                                                   pre_cfg, timings, t0)
+
+    batcher = ProfileBatcher(train_prof, train_rows[:, 2].astype(np.float32), t.batch_pairs, t.seed)
+    tx = gcc_optimizer(t, len(batcher))
+    key = jax.random.key(int(t.seed))
     state = create_train_state(gcc.init_gcc(jax.random.fold_in(key, 0), gcc_cfg), tx, jax.random.fold_in(key, 1))
     step_fn = make_gcc_train_step(tx, gcc_cfg)
-    put = jnp.asarray
+
+    def train_step(state, b):
+        state, loss = step_fn(state, b["profiles"], b["labels"], b["valid"])
+        return state, {"loss": loss}
+
+    to_device = lambda b: {k_: jnp.asarray(v) for k_, v in b.items()}  # noqa: E731
     if mesh is not None:
         from geoadapt_jax import distributed
 
-        distributed.check_divisible(bs, mesh, "gcc.batch_pairs")
-        put = lambda x: distributed.shard_batch(x, mesh)  # noqa: E731
+        distributed.check_divisible(int(t.batch_pairs), mesh, "gcc.batch_pairs")
+        to_device = dict  # run_epochs splits the numpy batch over the mesh
 
-    meta = {"stage": "gcc", "gcc": dataclasses.asdict(gcc_cfg), "train": t, "source": source_dataset.name}
-    ckpt = CheckpointManager(os.path.join(workdir, "checkpoints", "gcc"), meta=meta, max_to_keep=int(t["keep_checkpoints"]))
-    start_epoch = 0
-    restored = ckpt.restore_latest(state)
-    if restored is not None:
-        state, extra = restored
-        start_epoch = int(extra.get("epoch", -1)) + 1
-    if mesh is not None:
-        state = distributed.replicate(state, mesh)
-
+    meta = {"stage": "gcc", "gcc": dataclasses.asdict(gcc_cfg), "train": dataclasses.asdict(t),
+            "source": source_dataset.name}
     t2 = time.perf_counter()
-    y_train = train_rows[:, 2].astype(np.float32)
-    with MetricsWriter(os.path.join(workdir, "metrics.jsonl")) as log:
-        for epoch in range(start_epoch, int(t["epochs"])):
-            order = np.random.default_rng([int(t["seed"]), epoch]).permutation(len(train_rows))
-            order = np.concatenate([order, np.zeros(steps_per_epoch * bs - len(order), np.int64)])
-            valid = np.arange(steps_per_epoch * bs) < len(train_rows)
-            epoch_loss = []
-            for s in range(steps_per_epoch):
-                sl = slice(s * bs, (s + 1) * bs)
-                state, loss = step_fn(state, put(train_prof[order[sl]]), put(y_train[order[sl]]), put(valid[sl]))
-                epoch_loss.append(float(loss))
-            log.write(int(state.step), {"loss": float(np.mean(epoch_loss))}, stage="gcc", epoch=epoch)
-            faults.point("train-epoch:gcc")
-            ckpt.save(epoch, state, extra={"epoch": epoch})
-    ckpt.close()
+    state = run_epochs(
+        name="gcc", workdir=workdir, state=state, train_step=train_step, batcher=batcher, epochs=int(t.epochs),
+        steps_per_epoch=len(batcher), clouds_per_step=int(t.batch_pairs), meta=meta, keep=int(t.keep_checkpoints),
+        log_every=max(1, len(batcher)), to_device=to_device, mesh=mesh, scheme=EPOCH_NUMBERED, log="epochs",
+    )
     timings["train_s"] = time.perf_counter() - t2
+    result = _validation(state.params, gcc_cfg, pseudo, train_prof, val_prof, train_rows, val_rows, k, timings)
+    atomic.write_json(os.path.join(workdir, "gcc_val.json"), result, indent=2, default=float)
+    return state.params
 
-    params = state.params
+
+def _validation(params, gcc_cfg, pseudo, train_prof, val_prof, train_rows, val_rows, k, timings) -> dict:
+    """gcc_val.json: pair_metrics of the trained MLP on the training and held-out rows."""
     beta_of = jax.jit(lambda p, x: jax.nn.sigmoid(gcc.gcc_logit(p, x, gcc_cfg)))
-    result = {
-        "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], pseudo["alpha_pos"], pseudo["alpha_neg"]),
-        "val": (pair_metrics(np.asarray(beta_of(params, jnp.asarray(val_prof))), val_rows[:, 2], pseudo["alpha_pos"], pseudo["alpha_neg"])
-                if val_prof is not None else None),
-        "alpha_pos": pseudo["alpha_pos"],
-        "alpha_neg": pseudo["alpha_neg"],
+    return {
+        "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], pseudo.alpha_pos,
+                              pseudo.alpha_neg),
+        "val": (pair_metrics(np.asarray(beta_of(params, jnp.asarray(val_prof))), val_rows[:, 2], pseudo.alpha_pos,
+                             pseudo.alpha_neg) if val_prof is not None else None),
+        "alpha_pos": pseudo.alpha_pos,
+        "alpha_neg": pseudo.alpha_neg,
         "candidates": int(k) if gcc_cfg.context == "anchor" else None,
         "gcc_config": dataclasses.asdict(gcc_cfg),
         "timings_s": timings,
     }
-    atomic.write_json(os.path.join(workdir, "gcc_val.json"), result, indent=2, default=float)
-    return params
