@@ -304,8 +304,8 @@ class AdaptSection:
 SECTION_TYPES: dict[str, type] = {
     "pretrain": PretrainSection, "gcc": GCCTrainSection, "pseudo": PseudoSection, "adapt": AdaptSection,
 }
-for _name, _cls in SECTION_TYPES.items():  # the typed sections list exactly the table's fields
-    assert [f.name for f in dataclasses.fields(_cls)] == list(DEFAULTS[_name]), _name
+if any([f.name for f in dataclasses.fields(cls)] != list(DEFAULTS[name]) for name, cls in SECTION_TYPES.items()):
+    raise AssertionError("train.config: a typed section does not list exactly its DEFAULTS fields, in order")
 
 
 def typed_section(config, name: str):

@@ -111,6 +111,16 @@ def _write_json(path, obj):
     atomic.write_json(path, obj, indent=2, default=float)
 
 
+def _untrained_validation(path, params, model_cfg, source_val, pre_cfg, p: PretrainSection) -> dict:
+    """The untrained model's validation numbers: computed once and kept in `path` (a resumed run reads them)."""
+    if not os.path.exists(path):
+        val = validate(params, model_cfg, source_val, pre_cfg, p.val_radius, p.val_max_queries)
+        _write_json(path, val)
+        return val
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
 def run_pretrain(config, source_train, source_val, workdir: str, mesh=None):
     """Pre-train encoder + both heads on a labelled source; returns the trained params.
 
@@ -153,13 +163,8 @@ def run_pretrain(config, source_train, source_val, workdir: str, mesh=None):
     state = create_train_state(params, tx, jax.random.fold_in(key, 1))
 
     val_path = os.path.join(workdir, "pretrain_val.json")
-    val = {}
-    if source_val is not None and not os.path.exists(val_path + ".untrained"):
-        val["untrained"] = validate(params, model_cfg, source_val, pre_cfg, p.val_radius, p.val_max_queries)
-        _write_json(val_path + ".untrained", val["untrained"])
-    elif source_val is not None:
-        with open(val_path + ".untrained", encoding="utf-8") as f:
-            val["untrained"] = json.load(f)
+    val = {} if source_val is None else {"untrained": _untrained_validation(val_path + ".untrained", params, model_cfg,
+                                                                           source_val, pre_cfg, p)}
 
     meta = {"stage": "pretrain", "model": model_cfg.to_dict(), "preprocess": dataclasses.asdict(pre_cfg),
             "augment": None if aug_cfg is None else dataclasses.asdict(aug_cfg), "pretrain": dataclasses.asdict(p)}
