@@ -101,22 +101,23 @@ def _report_nonfinite(stage: str, tally) -> dict:
 
 
 # ----------------------------------------------------------------------------------- stages
-def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
+def pretrain_stage(config, run: Run, source_train, source_val, mesh=None, stage_cfg=None):
+    """Pre-trains on the labelled source (stage_cfg: ``train.config.PretrainStageConfig``, built
+    from ``config`` when None); returns the parameters (host numpy)."""
     from geoadapt_jax import io
+    from geoadapt_jax.train import config as tc
     from geoadapt_jax.train import run_pretrain
 
     if run.done("pretrain"):
         return load_params(run.params_path("pretrain"))
-    from geoadapt_jax.train.config import resolve
-
-    _say(f"stage pretrain: {len(source_train)} source scans, {resolve(config, 'pretrain')['epochs']} epochs")
+    stage_cfg = tc.pretrain_stage_config(config) if stage_cfg is None else stage_cfg
+    _say(f"stage pretrain: {len(source_train)} source scans, {stage_cfg.pretrain.epochs} epochs")
     faults.point("stage-start:pretrain")
     t0 = time.perf_counter()
     with io.count_nonfinite() as tally:
         # Host copies: the training steps donate their state, so device buffers handed to a later
         # stage could be consumed by it.
-        params = jax_to_numpy(run_pretrain(stage_config(config, "source"), source_train, source_val, str(run.workdir),
-                                           mesh=mesh))
+        params = jax_to_numpy(run_pretrain(stage_cfg, source_train, source_val, str(run.workdir), mesh=mesh))
     save_params(run.params_path("pretrain"), params)
     vp = run.workdir / "pretrain_val.json"
     val = read_json(vp)
@@ -131,8 +132,11 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None):
     return params
 
 
-def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None):
+def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None, stage_cfg=None):
+    """Trains the GCC on source pairs with the encoder frozen (stage_cfg:
+    ``train.config.GCCStageConfig``, built from ``config`` when None); returns its parameters."""
     from geoadapt_jax import io
+    from geoadapt_jax.train import config as tc
     from geoadapt_jax.train.gcc_stage import run_gcc_training
 
     inputs = {"model params": tree_digest(model_params)}
@@ -142,8 +146,9 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
     faults.point("stage-start:gcc")
     t0 = time.perf_counter()
     with io.count_nonfinite() as tally:
-        gcc_params = jax_to_numpy(run_gcc_training(stage_config(config, "source"), model_params, model_cfg,
-                                                   source_train, str(run.workdir), mesh=mesh))
+        stage_cfg = tc.gcc_stage_config(config) if stage_cfg is None else stage_cfg
+        gcc_params = jax_to_numpy(run_gcc_training(stage_cfg, model_params, model_cfg, source_train, str(run.workdir),
+                                                   mesh=mesh))
     save_params(run.params_path("gcc"), gcc_params)
     vp = run.workdir / "gcc_val.json"
     val = read_json(vp)
@@ -200,22 +205,23 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     return labels
 
 
-def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None):
-    """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view)."""
+def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None, stage_cfg=None):
+    """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view;
+    stage_cfg: ``train.config.AdaptStageConfig``, built from ``config`` when None)."""
     from geoadapt_jax import io
+    from geoadapt_jax.train import config as tc
     from geoadapt_jax.train import run_adapt
 
     inputs = {"initial params": tree_digest(init_params), "labels": labels.fingerprint()}
     if run.done(name, inputs):
         return load_params(run.params_path(name))
-    from geoadapt_jax.train.config import resolve
-
-    _say(f"stage {name}: re-training on {len(target_view)} target clouds, {resolve(config, 'adapt')['epochs']} epochs")
+    stage_cfg = tc.adapt_stage_config(config) if stage_cfg is None else stage_cfg
+    _say(f"stage {name}: re-training on {len(target_view)} target clouds, {stage_cfg.adapt.epochs} epochs")
     faults.point(f"stage-start:{name}")
     t0 = time.perf_counter()
     with io.count_nonfinite() as tally:
-        params = jax_to_numpy(run_adapt(stage_config(config, "target"), target_view, labels, init_params,
-                                        str(run.workdir), name=name, mesh=mesh))
+        params = jax_to_numpy(run_adapt(stage_cfg, target_view, labels, init_params, str(run.workdir), name=name,
+                                        mesh=mesh))
     save_params(run.params_path(name), params)
     run.mark(name, time.perf_counter() - t0, outputs=[run.params_path(name)], inputs=inputs,
              config={"adapt": resolved_sections(config)["adapt"]}, nonfinite_points=_report_nonfinite(name, tally))
@@ -512,8 +518,11 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     from geoadapt_jax.data.mining import mine_pairs
     from geoadapt_jax.train.config import resolve
 
+    from geoadapt_jax.train import config as tc
+
     t_start = time.perf_counter()
     model_cfg, pre, gcc_cfg = _configs(config)
+    stage_cfgs = tc.stage_configs(config)  # typed and validated once, before any data is read
     write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
 
     # Open (and for the simulated default, generate) both datasets before any training.
@@ -534,8 +543,10 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     if len(target_view) < 2:
         raise ValueError(f"target {config.target.name!r}: {len(target_view)} training clouds (split 'train'); "
                          f"pseudo-labelling needs at least 2")
-    params = pretrain_stage(config, run, source_train, source_val, mesh)  # every stage needs it
-    gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh) if "gcc" in plan else None
+    params = pretrain_stage(config, run, source_train, source_val, mesh, stage_cfgs["pretrain"])  # every stage needs it
+    gcc_params = None
+    if "gcc" in plan:
+        gcc_params = gcc_stage(config, run, params, model_cfg, source_train, mesh, stage_cfgs["gcc"])
     labels = None
     if "pseudo_label" in plan:
         labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"],
@@ -558,12 +569,14 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
             notes.append(msg)
             methods["geoadapt"] = params
         else:
-            methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh)
+            methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh,
+                                              stage_cfg=stage_cfgs["adapt"])
     if "supervised" in plan:
         # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
         pr = resolve(config, "pretrain")
         gt = mine_pairs(target_train.positions(), float(pr["pos_radius"]), float(pr["neg_radius"]))
-        methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh)
+        methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh,
+                                            stage_cfg=stage_cfgs["adapt"])
     results = None
     if "evaluate" in plan:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,
