@@ -416,13 +416,13 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
                            batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
     if jax.process_count() > 1:
         # Each process scores its own anchors and writes a part; process 0 merges them.
-        distributed.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
-                                       str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
-                                       alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
-                                       pair_chunk=int(p["pair_chunk"]))
+        pl.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
+                              str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
+                              alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
+                              pair_chunk=int(p["pair_chunk"]))
         distributed.sync("pseudo_label_parts")
         if distributed.is_main_process():
-            distributed.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
+            pl.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
         distributed.sync("pseudo_label_merged")
         labels = pl.PseudoLabels.load(out)
     else:

@@ -48,8 +48,9 @@ def _lookup(keys: np.ndarray, q: np.ndarray) -> np.ndarray:
 class PairLabels:
     """Pair labels over ``num`` scans (dataset indices 0..num-1).
 
-    Build with ``mine_pairs`` (ground truth; negatives implicit = beyond t_neg) or
-    ``PairLabels.from_explicit`` (pseudo-labels; negatives listed). Attributes:
+    Build with ``mine_pairs`` (ground truth; negatives implicit = beyond t_neg),
+    ``PairLabels.from_explicit`` (pseudo-labels; negatives listed per anchor) or
+    ``PairLabels.from_pairs`` (either kind from (rows, cols) pair lists). Attributes:
       num: number of scans.
       explicit: True when negatives are listed explicitly.
     A scan is never its own positive or negative. Labels are directed (row i lists the labels
@@ -66,6 +67,19 @@ class PairLabels:
         self._oth_keys = _keys(self.num, *other)
 
     # -- construction -------------------------------------------------------------------
+    @classmethod
+    def from_pairs(cls, num: int, positives: tuple[np.ndarray, np.ndarray], others: tuple[np.ndarray, np.ndarray],
+                   *, explicit: bool) -> "PairLabels":
+        """Labels from pair lists: ``positives`` / ``others`` are (rows [P] int, cols [P] int).
+
+        Pair (rows[p], cols[p]) says cols[p] relates to anchor rows[p]; indices in [0, num).
+        ``others`` are the negatives with ``explicit=True`` (everything unlisted is neither), the
+        non-negatives with ``explicit=False`` (everything unlisted is a negative). Duplicate
+        pairs count once; pairs are kept as given otherwise (the caller drops self-pairs).
+        """
+        num = int(num)
+        return cls(num, _csr(num, *positives), _csr(num, *others), explicit=explicit)
+
     @classmethod
     def from_explicit(cls, num: int, positives: Sequence[np.ndarray], negatives: Sequence[np.ndarray]) -> "PairLabels":
         """Pseudo-labels: ``positives[i]`` / ``negatives[i]`` are int arrays of scan indices.
@@ -249,13 +263,13 @@ def mine_pairs(
     if time_window is not None:
         keep &= ~((seq[i] == seq[j]) & (np.abs(ts[i] - ts[j]) < time_window))
     i, j = i[keep], j[keep]
-    pos_csr = _csr(s, np.concatenate([i, j]), np.concatenate([j, i]))
+    positives = (np.concatenate([i, j]), np.concatenate([j, i]))
 
     # Negatives are strictly beyond t_neg, so everything at distance <= t_neg is a non-negative:
     # query_pairs is inclusive, which is exactly that set.
     nn = tree.query_pairs(t_neg, output_type="ndarray").astype(np.int64)
-    nn_csr = _csr(s, np.concatenate([nn[:, 0], nn[:, 1]]), np.concatenate([nn[:, 1], nn[:, 0]]))
-    return PairLabels(s, pos_csr, nn_csr, explicit=False)
+    non_negatives = (np.concatenate([nn[:, 0], nn[:, 1]]), np.concatenate([nn[:, 1], nn[:, 0]]))
+    return PairLabels.from_pairs(s, positives, non_negatives, explicit=False)
 
 
 class RevisitFlags(NamedTuple):

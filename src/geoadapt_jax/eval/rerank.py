@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from geoadapt_jax import host
+
 __all__ = ["RerankResult", "pair_sgv_scores", "sgv_rerank"]
 
 
@@ -132,18 +134,15 @@ def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_
     scores = np.full(top.shape, -np.inf, np.float32)
     total = qi.size
     chunk = int(max(1, min(pair_chunk, max(total, 1))))
+
+    def call(_, a, b):
+        return np.asarray(score_fn(jnp.asarray(qx[a]), jnp.asarray(qf[a]), jnp.asarray(qm[a]),
+                                   jnp.asarray(bx[b]), jnp.asarray(bf[b]), jnp.asarray(bm[b])), np.float32)
+
     with tqdm(total=total, desc="SGV pairs", unit="pair", disable=not progress) as bar:
-        for start in range(0, total, chunk):
-            stop = min(start + chunk, total)
-            a, b = qi[start:stop], ci[start:stop]
-            pad = chunk - (stop - start)
-            if pad:
-                a = np.concatenate([a, np.full(pad, a[0])])
-                b = np.concatenate([b, np.full(pad, b[0])])
-            out = np.asarray(score_fn(jnp.asarray(qx[a]), jnp.asarray(qf[a]), jnp.asarray(qm[a]),
-                                      jnp.asarray(bx[b]), jnp.asarray(bf[b]), jnp.asarray(bm[b])), np.float32)
-            scores[qi[start:stop], slot[start:stop]] = out[: stop - start]
-            bar.update(stop - start)
+        out = host.map_chunks(call, (qi, ci), chunk, pad="first", on_chunk=lambda start, stop: bar.update(stop - start))
+    if out is not None:
+        scores[qi, slot] = out
     order = np.argsort(-scores, axis=1, kind="stable")
     new = rankings.copy()
     new[:, :k] = np.take_along_axis(top, order, axis=1)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from geoadapt_jax import atomic, faults, gcc, losses
+from geoadapt_jax import atomic, faults, gcc, host, losses
 from geoadapt_jax.train.checkpoint import CheckpointManager
 from geoadapt_jax.train.metrics import MetricsWriter
 from geoadapt_jax.train.config import DEFAULTS, preprocess_config_of, resolve, section
@@ -122,16 +122,13 @@ def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk, sets=False):
     cloud arrays) in fixed-size calls (the last padded: one compiled shape), concatenated.
     sets=True: pairs is [A, 1 + K], an anchor and its K candidates per row, and batch_b is the
     candidates' [A, K, ...] (for `gcc.candidate_set_profiles`)."""
-    outs = []
-    for s in range(0, len(pairs), chunk):
-        rows = pairs[s : s + chunk]
-        n = len(rows)
-        rows = np.concatenate([rows, np.repeat(rows[-1:], chunk - n, axis=0)])
+    def call(_, rows):
         a, b = rows[:, 0], (rows[:, 1:] if sets else rows[:, 1])
-        res = fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
-                 {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg)
-        outs.append([np.asarray(r)[:n] for r in res])
-    return [np.concatenate(parts) for parts in zip(*outs)] if outs else None
+        return tuple(fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
+                        {"xyz": xyz[b], "feat": local[b], "mask": mask[b]}, gcc_cfg))
+
+    out = host.map_chunks(call, (pairs,), chunk, pad="last")
+    return None if out is None else list(out)
 
 
 def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):
