@@ -15,7 +15,7 @@ Models (`--models`; sizes, GCC and K from the experiment configs):
   * real: `experiments/mulran_to_wild.py:karawatha` (4,096 points, its GCC). Holding its
     features takes 330 KB a cloud (13 GB at 40k), so only `--real-anchors` anchors, spread
     evenly over the S clouds, are scored, with the features of just the clouds they touch
-    (as `distributed.pseudo_label_shard` gathers a compact set); retrieval runs over all S,
+    (as `pseudo_labels.pseudo_label_shard` gathers a compact set); retrieval runs over all S,
     and the gathering and GCC times are scaled by S / anchors (the per-anchor work does not
     depend on S). Its rows say so.
 
@@ -204,7 +204,7 @@ def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = Fal
             "generate_s": gen, **{p: float(times.get(p, 0.0)) for p in ("retrieval", "gather", "gcc", "labelling")},
             "wall_s": wall, "pairs_per_s": s * k / wall, "peak_rss_mib": peak, "cpu_s": cpu,
             "load": (load1 + os.getloadavg()[0]) / 2,
-            "platform": jax.devices()[0].platform, "workers": workers or pl._default_workers(None)}
+            "platform": jax.devices()[0].platform, "workers": workers or pl.default_workers(None)}
 
 
 def per_query_rates(rounds: int, n: int = 256, iters: int = 10) -> dict:

@@ -15,6 +15,7 @@ import pytest
 
 from geoadapt_jax import distributed, gcc
 from geoadapt_jax import pseudo_labels as pl
+from geoadapt_jax.pseudo_labels import scoring
 from geoadapt_jax.models import LOCAL_DECODER, ModelConfig, init_model
 from geoadapt_jax.train import StepConfig, create_train_state
 from geoadapt_jax.train.pretrain import DEVICE_KEYS, OptimizerConfig, compiled_step, run_epochs
@@ -109,7 +110,7 @@ _PAIRS_JIT = jax.jit(gcc.score_pairs, static_argnums=(3,))
 def _record_candidate_sets(monkeypatch, seen):
     """Route score_candidates' jitted candidate-set scorer through a recorder of how many devices
     its anchors and its betas live on."""
-    real = pl._jitted_score_candidate_sets
+    real = scoring._jitted_score_candidate_sets
 
     def patched(mesh=None):
         fn = real(mesh)
@@ -121,7 +122,7 @@ def _record_candidate_sets(monkeypatch, seen):
 
         return wrapped
 
-    monkeypatch.setattr(pl, "_jitted_score_candidate_sets", patched)
+    monkeypatch.setattr(scoring, "_jitted_score_candidate_sets", patched)
 
 
 @pytest.mark.parametrize("ndev", [4, 2, 1])
@@ -162,7 +163,7 @@ def test_sharded_scoring_compiles_once_per_mesh_and_control_is_unsplit(cpu_devic
     idx, _ = pl.retrieve_topk(desc, k=5)
     params = _gcc_params()
     mesh = distributed.make_mesh(cpu_devices)
-    fn = pl._jitted_score_candidate_sets(mesh)
+    fn = scoring._jitted_score_candidate_sets(mesh)
     pl.score_candidates(params, GCC, xyz, local, mask, idx, chunk=16, progress=False, mesh=mesh)
     size = fn._cache_size()
     # 12 anchors, 3 per call rounded up to 4 (the device count): new values, no new compilation.
@@ -190,13 +191,13 @@ def test_process_parts_merge_to_single_process_file(cpu_devices, tmp_path):
     assert single.positive.any() and single.negative.any() and not single.excluded.all()
     single.save(tmp_path / "single.npz")
     mesh = distributed.make_mesh(cpu_devices[:2])
-    paths = [distributed.pseudo_label_shard(desc, xyz, local, mask, params, GCC, tmp_path, process_index=i,
-                                            process_count=2, mesh=mesh, **kw) for i in (1, 0)]
+    paths = [pl.pseudo_label_shard(desc, xyz, local, mask, params, GCC, tmp_path, process_index=i,
+                                   process_count=2, mesh=mesh, **kw) for i in (1, 0)]
     assert sorted(p.rsplit("/", 1)[1] for p in paths) == [
         "pseudo_labels.part-0-of-2.npz", "pseudo_labels.part-1-of-2.npz"]
     part1 = pl.PseudoLabels.load(paths[0])
     np.testing.assert_array_equal(part1.anchors, np.arange(6, 11))  # process 1: the last 5 of 11
-    merged = distributed.merge_pseudo_label_parts(tmp_path, 2)
+    merged = pl.merge_pseudo_label_parts(tmp_path, 2)
     disk = pl.PseudoLabels.load(tmp_path / "pseudo_labels.npz")
     want = pl.PseudoLabels.load(tmp_path / "single.npz")
     for got in (merged, disk):
@@ -209,14 +210,14 @@ def test_process_parts_merge_to_single_process_file(cpu_devices, tmp_path):
     # Controls: a missing part, and a part duplicated in place of another, are refused.
     os.unlink(paths[0])
     with pytest.raises(FileNotFoundError, match="part 1 of 2 missing"):
-        distributed.merge_pseudo_label_parts(tmp_path, 2)
+        pl.merge_pseudo_label_parts(tmp_path, 2)
     part1.save(paths[0])
-    part1.save(distributed.pseudo_label_part_path(tmp_path, 0, 2))
+    part1.save(pl.pseudo_label_part_path(tmp_path, 0, 2))
     with pytest.raises(ValueError, match="exactly once"):
-        distributed.merge_pseudo_label_parts(tmp_path, 2)
+        pl.merge_pseudo_label_parts(tmp_path, 2)
     with pytest.raises(ValueError, match="process_index 2 outside"):
-        distributed.pseudo_label_shard(desc, xyz, local, mask, params, GCC, tmp_path, process_index=2,
-                                       process_count=2, **kw)
+        pl.pseudo_label_shard(desc, xyz, local, mask, params, GCC, tmp_path, process_index=2,
+                              process_count=2, **kw)
 
 
 # ------------------------------------------------------------------------------- training

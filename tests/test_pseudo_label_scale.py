@@ -12,6 +12,7 @@ import pytest
 from _paths import REPO_ROOT
 from geoadapt_jax import gcc
 from geoadapt_jax import pseudo_labels as pl
+from geoadapt_jax.pseudo_labels import scoring
 from geoadapt_jax.gcc import batched
 
 sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
@@ -109,7 +110,7 @@ def test_an_error_in_one_worker_stops_the_others(monkeypatch):
     xyz, feat, mask = _clouds(np.random.default_rng(6), 40, 24, 4)
     idx, _ = pl.retrieve_topk(np.random.default_rng(7).normal(size=(40, 5)).astype(np.float32), k=4)
     calls = []
-    real = pl._jitted_score_candidate_sets
+    real = scoring._jitted_score_candidate_sets
 
     def failing(mesh=None):
         fn = real(mesh)
@@ -122,7 +123,7 @@ def test_an_error_in_one_worker_stops_the_others(monkeypatch):
 
         return wrapped
 
-    monkeypatch.setattr(pl, "_jitted_score_candidate_sets", failing)
+    monkeypatch.setattr(scoring, "_jitted_score_candidate_sets", failing)
     with pytest.raises(RuntimeError, match="third call"):
         pl.score_candidates(params, cfg, xyz, feat, mask, idx, chunk=4, progress=False, workers=2)
     assert len(calls) < 40  # one anchor a call: the calls not yet started were dropped

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import pseudo_labels as pl
+from geoadapt_jax.pseudo_labels import retrieval
 
 
 def _brute_topk(desc, k, exclude_self):
@@ -37,9 +38,9 @@ def test_retrieve_topk_ties_no_recompile_and_jit_agreement():
     desc[10:] = 1.0  # two groups of identical descriptors: every distance inside a group ties
     idx, _ = pl.retrieve_topk(desc, k=4, chunk=8)
     assert idx[0].tolist() == [1, 2, 3, 4] and idx[12].tolist() == [10, 11, 13, 14]
-    before = pl._topk_chunk._cache_size()
+    before = retrieval._topk_chunk._cache_size()
     pl.retrieve_topk(desc + 0.5, k=4, chunk=8)  # 3 chunks (the last padded), new values
-    assert pl._topk_chunk._cache_size() == before
+    assert retrieval._topk_chunk._cache_size() == before
     rng = np.random.default_rng(0)
     d2 = rng.normal(size=(20, 3)).astype(np.float32)
     jitted = pl.retrieve_topk(d2, k=5, chunk=8)

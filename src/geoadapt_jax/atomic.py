@@ -3,16 +3,20 @@
 Every writer of the project that leaves a file for a later run or for a person goes through
 here (orbax writes the checkpoints themselves, atomically per step):
 
-* ``write_bytes`` / ``write_text`` / ``write_json`` / ``open_for_write``: the data goes to a
-  temporary file beside the target (``.NAME.PID.XXXXXX.tmp``), is flushed and fsynced, renamed
-  over the target with ``os.replace`` (atomic on POSIX file systems), and the folder is fsynced
-  so that the rename survives a power cut too. On any failure the temporary file is removed and
-  the target is left as it was.
+* ``write_bytes`` / ``write_text`` / ``write_json`` / ``write_figure`` / ``open_for_write``: the
+  data goes to a temporary file beside the target (``.NAME.PID.XXXXXX.tmp``), is flushed and
+  fsynced, renamed over the target with ``os.replace`` (atomic on POSIX file systems), and the
+  folder is fsynced so that the rename survives a power cut too. On any failure the temporary
+  file is removed and the target is left as it was.
+* ``open_dir_for_write``: the same for a whole folder: it is filled under a temporary name
+  beside the target (same naming) and renamed into place, the previous folder moved aside
+  first and removed after (so a reader sees the old folder or the new one, never a mix).
 * A write that the file system refuses (full disk, read-only mount, no permission, quota) raises
   ``WriteError`` (an ``OSError`` with the same errno) naming the file and the reason, and saying
   that the previous file is unchanged.
-* ``remove_stale_temps(folder)``: deletes the temporaries left by a writer that was killed
-  mid-write (their process no longer runs). Call it only while holding the folder's lock.
+* ``remove_stale_temps(folder)``: deletes the temporaries (files and folders) left by a writer
+  that was killed mid-write (their process no longer runs). Call it only while holding the
+  folder's lock.
 * ``sha256_file(path)``: the checksum the stage markers and checkpoint manifests record.
 
 ``durable=False`` skips the fsyncs (the rename stays atomic against a killed process, not
@@ -29,13 +33,14 @@ import json
 import os
 import pathlib
 import re
+import shutil
 import tempfile
 from typing import Any, Iterator
 
 from geoadapt_jax import faults
 
-__all__ = ["WriteError", "is_temp_name", "open_for_write", "remove_stale_temps", "sha256_bytes", "sha256_file",
-           "write_bytes", "write_json", "write_text"]
+__all__ = ["WriteError", "is_temp_name", "open_dir_for_write", "open_for_write", "remove_stale_temps", "sha256_bytes",
+           "sha256_file", "write_bytes", "write_figure", "write_json", "write_text"]
 
 _REASONS = {
     errno.ENOSPC: "no space left on the device",
@@ -52,6 +57,7 @@ _REASONS = {
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 _MODE = 0o666 & ~_UMASK
+_DIR_MODE = 0o777 & ~_UMASK
 
 _TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.tmp$")
 
@@ -89,6 +95,11 @@ def _fsync_dir(folder: pathlib.Path) -> None:
         os.close(fd)
 
 
+def _temp_prefix(path: pathlib.Path) -> str:
+    """The one temporary-name scheme, files and folders: ``.NAME.PID.`` + random + ``.tmp``."""
+    return f".{path.name[:180]}.{os.getpid()}."
+
+
 @contextlib.contextmanager
 def open_for_write(path, mode: str = "wb", *, durable: bool = True, encoding: str | None = None) -> Iterator[Any]:
     """A file object whose content replaces ``path`` atomically when the block ends without error.
@@ -103,7 +114,7 @@ def open_for_write(path, mode: str = "wb", *, durable: bool = True, encoding: st
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{name[:180]}.{os.getpid()}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temp_prefix(path), suffix=".tmp")
         os.fchmod(fd, _MODE)
         kw = {} if mode == "wb" else {"encoding": encoding or "utf-8", "newline": ""}
         with os.fdopen(fd, mode, **kw) as f:
@@ -127,6 +138,44 @@ def open_for_write(path, mode: str = "wb", *, durable: bool = True, encoding: st
     faults.point(f"write-done:{name}")
 
 
+@contextlib.contextmanager
+def open_dir_for_write(path) -> Iterator[pathlib.Path]:
+    """A fresh empty folder whose content replaces the folder ``path`` when the block ends without error.
+
+    The block writes its files into the yielded folder (a temporary ``.NAME.PID.XXXXXX.tmp``
+    beside ``path``; write them with this module's functions so each file is complete). Then an
+    existing ``path`` is renamed aside, the temporary renamed to ``path``, the old folder
+    removed and the parent fsynced. Any exception inside the block removes the temporary and
+    leaves ``path`` untouched; a refused folder operation raises WriteError.
+    """
+    path = pathlib.Path(path)
+    tmp = aside = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = pathlib.Path(tempfile.mkdtemp(dir=path.parent, prefix=_temp_prefix(path), suffix=".tmp"))
+        os.chmod(tmp, _DIR_MODE)  # what os.makedirs would give (mkdtemp gives 0700)
+        yield tmp
+        if path.exists():
+            aside = pathlib.Path(tempfile.mkdtemp(dir=path.parent, prefix=_temp_prefix(path), suffix=".tmp"))
+            os.replace(path, aside)
+        os.replace(tmp, path)
+        tmp = None
+        _fsync_dir(path.parent)
+    except OSError as e:
+        if isinstance(e, WriteError):
+            raise
+        raise WriteError(path, e) from e
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if aside is not None:
+            if path.exists():
+                shutil.rmtree(aside, ignore_errors=True)
+            else:  # the new folder never arrived: put the old one back
+                with contextlib.suppress(OSError):
+                    os.replace(aside, path)
+
+
 def write_bytes(path, data: bytes, *, durable: bool = True) -> None:
     """Replaces ``path`` with ``data`` atomically (see the module docstring)."""
     data = bytes(data)
@@ -148,6 +197,16 @@ def write_text(path, text: str, *, durable: bool = True, encoding: str = "utf-8"
 def write_json(path, obj, *, durable: bool = True, **dumps_kwargs) -> None:
     """Replaces ``path`` with ``json.dumps(obj, **dumps_kwargs)`` and a final newline, atomically."""
     write_text(path, json.dumps(obj, **dumps_kwargs) + "\n", durable=durable)
+
+
+def write_figure(path, fig, *, durable: bool = True, **savefig_kwargs) -> None:
+    """Replaces ``path`` with matplotlib figure ``fig`` atomically, in the format its suffix names
+    (png without one); ``savefig_kwargs`` (dpi, ...) go to ``fig.savefig``."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format=pathlib.Path(path).suffix.lstrip(".").lower() or "png", **savefig_kwargs)
+    write_bytes(path, buf.getvalue(), durable=durable)
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -176,7 +235,7 @@ def _pid_alive(pid: int) -> bool:
 
 
 def remove_stale_temps(folder) -> list[pathlib.Path]:
-    """Deletes this module's temporaries in ``folder`` whose writing process no longer runs.
+    """Deletes this module's temporaries (files and folders) in ``folder`` whose writer no longer runs.
 
     Returns the removed paths. Only safe while no other host writes into the folder (the pid is
     checked on this host): call it while holding the folder's lock.
@@ -187,8 +246,12 @@ def remove_stale_temps(folder) -> list[pathlib.Path]:
         return removed
     for p in folder.iterdir():
         m = _TEMP_RE.match(p.name)
-        if m and p.is_file() and not _pid_alive(int(m.group("pid"))):
-            with contextlib.suppress(OSError):
-                p.unlink()
+        if m and not _pid_alive(int(m.group("pid"))):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
                 removed.append(p)
+            elif p.is_file():
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                    removed.append(p)
     return removed

@@ -63,7 +63,6 @@ import dataclasses
 import functools
 import json
 import os
-import shutil
 from typing import NamedTuple, Sequence
 
 import jax
@@ -852,19 +851,16 @@ class LoopClosureIndex:
                 "measure_floor": self.measure_floor, "seed": self.seed}
 
     def save(self, directory) -> str:
-        """Write the index to `directory` atomically (a sibling temp folder renamed into place).
+        """Write the index to `directory` atomically (`atomic.open_dir_for_write`: a sibling temporary
+        folder renamed into place).
 
         Contents: arrays.npz (descriptors, clouds, features, masks, timestamps, odometry,
         records), index.json (settings with the guards, GCC, bundle reference); bundle/ when the
         bundle has no path.
         """
         directory = os.path.abspath(os.fspath(directory))
-        parent = os.path.dirname(directory)
-        os.makedirs(parent, exist_ok=True)
-        tmp = f"{directory}.tmp.{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        os.makedirs(tmp)
-        try:
+        with atomic.open_dir_for_write(directory) as folder:
+            tmp = os.fspath(folder)
             s, n = self._store, len(self)
             cl = self._records
             with atomic.open_for_write(os.path.join(tmp, "arrays.npz")) as f:
@@ -888,16 +884,6 @@ class LoopClosureIndex:
             info = {"format": _FORMAT, "size": n, "bundle": bundle_ref, "settings": self._settings(),
                     "gcc": dataclasses.asdict(self.gcc_cfg) if gcc_own else None}
             atomic.write_json(os.path.join(tmp, "index.json"), info, indent=2)
-            old = None
-            if os.path.exists(directory):
-                old = f"{directory}.old.{os.getpid()}"
-                os.replace(directory, old)
-            os.replace(tmp, directory)
-            if old:
-                shutil.rmtree(old, ignore_errors=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return directory
 
     @classmethod

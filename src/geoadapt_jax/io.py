@@ -21,6 +21,7 @@ import threading
 
 import numpy as np
 
+from geoadapt_jax import atomic
 from geoadapt_jax.ops.se3 import se3_from_quaternion, se3_from_rpy, se3_invert
 
 __all__ = [
@@ -271,7 +272,7 @@ def write_kitti_bin(path: PathLike, points: np.ndarray) -> None:
     if pts.shape[1] == 3:
         pts = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-    pts.astype("<f4").tofile(path)
+    atomic.write_bytes(path, pts.astype("<f4").tobytes())
 
 
 # --------------------------------------------------------------------------------------------
@@ -454,7 +455,7 @@ def write_pcd(path: PathLike, points: np.ndarray, binary: bool = True) -> None:
         f"DATA {'binary' if binary else 'ascii'}\n"
     )
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as f:
+    with atomic.open_for_write(path, "wb") as f:
         f.write(header.encode("ascii"))
         if binary:
             f.write(pts.astype("<f4").tobytes())
@@ -650,15 +651,17 @@ def write_kitti_poses(poses_path: PathLike, calib_path: PathLike, poses: np.ndar
     cam = poses @ se3_invert(tr)
     for fp in (poses_path, calib_path):
         pathlib.Path(fp).parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(poses_path, cam[:, :3, :].reshape(-1, 12), fmt="%.12e")
-    with open(calib_path, "w") as f:
+    with atomic.open_for_write(poses_path, "w") as f:
+        np.savetxt(f, cam[:, :3, :].reshape(-1, 12), fmt="%.12e")
+    with atomic.open_for_write(calib_path, "w") as f:
         f.write("Tr: " + " ".join(f"{v:.12e}" for v in tr[:3, :].ravel()) + "\n")
 
 
 def write_kitti_times(path: PathLike, times: np.ndarray) -> None:
     """Writes [S] times in seconds, one a line."""
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.asarray(times, np.float64).reshape(-1), fmt="%.6e")
+    with atomic.open_for_write(path, "w") as f:
+        np.savetxt(f, np.asarray(times, np.float64).reshape(-1), fmt="%.6e")
 
 
 # Base -> Ouster extrinsic of the MulRan platform (about Rz(180 deg) and the lever arm in metres).
@@ -775,7 +778,7 @@ def write_wild_places_poses(csv_path: PathLike, timestamps: np.ndarray, poses: n
     q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
     table = np.concatenate([ts[:, None], poses[:, :3, 3], q], axis=1)
     pathlib.Path(csv_path).parent.mkdir(parents=True, exist_ok=True)
-    with open(csv_path, "w") as f:
+    with atomic.open_for_write(csv_path, "w") as f:
         f.write("timestamp,x,y,z,qx,qy,qz,qw\n")
         for r in table:
             f.write(f"{r[0]:.6f}," + ",".join(f"{v:.10g}" for v in r[1:]) + "\n")

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
+from geoadapt_jax import atomic  # noqa: E402
 from geoadapt_jax.data.synthetic.generate import route_length_for  # noqa: E402
 from geoadapt_jax.data.synthetic.primitives import BOX, CYLINDER, FERN, KIND_NAMES, MATERIALS  # noqa: E402
 from geoadapt_jax.data.synthetic.raycast import ScanCaster  # noqa: E402
@@ -80,7 +81,7 @@ def plot_world(name: str, path: pathlib.Path, *, seed: int = 0, runs: int = 4, s
     ax.set_title(f"{name} world (seed {seed}): {kinds}; dashed = test regions")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.write_figure(path, fig, dpi=110)
     plt.close(fig)
 
 
@@ -101,7 +102,7 @@ def plot_scans(path: pathlib.Path, *, seed: int = 0):
         ax.set_ylim(-lim, lim)
         ax.set_title(f"{w} / {s}: {len(pts)} points, 90% within {np.percentile(r, 90):.0f} m", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    atomic.write_figure(path, fig, dpi=100)
     plt.close(fig)
 
 
@@ -165,7 +166,7 @@ def plot_revisit(name: str, path: pathlib.Path, *, seed: int = 0, runs: tuple[in
             ax.tick_params(labelsize=7)
     fig.suptitle(f"{name} (seed {seed}): the same place in runs {runs[0]} and {runs[1]}", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
+    atomic.write_figure(path, fig, dpi=dpi)
     plt.close(fig)
 
 
