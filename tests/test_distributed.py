@@ -220,6 +220,20 @@ def test_process_parts_merge_to_single_process_file(cpu_devices, tmp_path):
                               process_count=2, **kw)
 
 
+def test_distributed_knows_nothing_of_pseudo_labels_and_part_names_are_kept():
+    import subprocess
+    import sys
+
+    code = ("import sys, geoadapt_jax.distributed as d; "
+            "print(sorted(m for m in sys.modules if m.startswith('geoadapt_jax.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['geoadapt_jax.distributed']"
+    assert not hasattr(distributed, "pseudo_label_shard")
+    # The names earlier runs wrote, so their parts still merge.
+    assert pl.PART_PATTERN == "pseudo_labels.part-{k}-of-{n}.npz"
+    assert pl.pseudo_label_part_path("w", 1, 3) == os.path.join("w", "pseudo_labels.part-1-of-3.npz")
+
+
 # ------------------------------------------------------------------------------- training
 def _batch(seed=0, t=4, n=MODEL.num_points, c=16):
     """T places: anchor, its noisy re-sample as positive, another place as negative."""

@@ -103,6 +103,32 @@ def test_explicit_labels():
         PairLabels.from_explicit(3, [[]], [[]])
 
 
+def test_from_pairs_builds_both_kinds_from_pair_lists():
+    pos, _, _ = _world(3, s=80)
+    mined = mine_pairs(pos, 3.0, 20.0)
+    p, n = _brute(pos, 3.0, 20.0)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    nn = (d <= 20.0) & ~np.eye(len(pos), dtype=bool)
+    # Implicit: positives and non-negatives; pairs given twice, unsorted, count once.
+    rows_p, cols_p = np.nonzero(p)
+    rows_o, cols_o = np.nonzero(nn)
+    twice = lambda a: np.concatenate([a, a])[::-1]  # noqa: E731
+    built = PairLabels.from_pairs(len(pos), (twice(rows_p), twice(cols_p)), (twice(rows_o), twice(cols_o)),
+                                  explicit=False)
+    assert built.fingerprint() == mined.fingerprint()
+    np.testing.assert_array_equal(built.neg_mask(np.arange(len(pos))), n)
+    # Explicit: the same lists as from_explicit gives.
+    positives = [np.flatnonzero(p[i]) for i in range(len(pos))]
+    negatives = [np.flatnonzero(n[i])[:3] for i in range(len(pos))]
+    ex = PairLabels.from_explicit(len(pos), positives, negatives)
+    r_n = np.concatenate([np.full(len(c), i) for i, c in enumerate(negatives)])
+    built = PairLabels.from_pairs(len(pos), (rows_p, cols_p), (r_n, np.concatenate(negatives)), explicit=True)
+    assert built.explicit and built.fingerprint() == ex.fingerprint()
+    # Control: one pair fewer changes the labels.
+    fewer = PairLabels.from_pairs(len(pos), (rows_p[1:], cols_p[1:]), (rows_o, cols_o), explicit=False)
+    assert fewer.fingerprint() != mined.fingerprint()
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match="non-finite"):
         mine_pairs(np.array([[0.0, 0, 0], [np.nan, 0, 0]]))
