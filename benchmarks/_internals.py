@@ -123,32 +123,6 @@ def power_eps() -> float:
     return core._POWER_EPS
 
 
-# ------------------------------------------------------------------------------ pseudo-labelling
-def default_workers(mesh=None) -> int:
-    """Worker threads `score_candidates` uses when not told (`pseudo_labels._default_workers`).
-    Public replacement: pseudo_labels.default_workers."""
-    from geoadapt_jax import pseudo_labels
-
-    return pseudo_labels._default_workers(mesh)
-
-
-# ------------------------------------------------------------------------------ pipeline
-def stage_configs(config):
-    """(ModelConfig, {"source"|"target": PreprocessConfig}, GCCConfig) of an experiment config
-    (`pipeline._configs`). Public replacement: the pipeline's public config reader."""
-    from geoadapt_jax import pipeline
-
-    return pipeline._configs(config)
-
-
-def dataset_loader(kind: str):
-    """The loader function of a dataset kind of the config (`pipeline._loader`).
-    Public replacement: the pipeline's or geoadapt_jax.data's public loader lookup."""
-    from geoadapt_jax import pipeline
-
-    return pipeline._loader(kind)
-
-
 # ------------------------------------------------------------------------------ ops
 def use_reference_neighbour_ops() -> None:
     """Swaps the fast kNN and FPS kernels for their first implementations, model-wide, for the rest

@@ -229,7 +229,7 @@ def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = Fal
             "generate_s": gen, **{p: float(times.get(p, 0.0)) for p in ("retrieval", "gather", "gcc", "labelling")},
             "wall_s": wall, "pairs_per_s": s * k / wall, "peak_rss_mib": peak, "cpu_s": cpu,
             "load": (load1 + os.getloadavg()[0]) / 2,
-            "platform": jax.devices()[0].platform, "workers": workers or _internals.default_workers(None)}
+            "platform": jax.devices()[0].platform, "workers": workers or pl.default_workers(None)}
 
 
 def growth_exponent(sizes, walls) -> float:
@@ -307,14 +307,14 @@ def _load(workdir: pathlib.Path):
 
     import ml_collections
 
-    from geoadapt_jax import pipeline
+    from geoadapt_jax import data, pipeline
 
     config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
-    model_cfg, pre, gcc_cfg = _internals.stage_configs(config)
+    model_cfg, pre, gcc_cfg = pipeline.model_configs(config)
     # Read the simulated target where the demo generated it; never regenerate it from here.
     sec = config.target
     root = sec.root if sec.get("generate") is None else os.path.join(sec.root, f"{sec.generate.world}_{sec.generate.sensor}")
-    target = _internals.dataset_loader(sec.kind)(root, **dict(sec.get("args") or {})).subset("train")
+    target = data.loader(sec.kind)(root, **dict(sec.get("args") or {})).subset("train")
     model = pipeline.load_params(workdir / "params" / "pretrain.msgpack")
     gparams = pipeline.load_params(workdir / "params" / "gcc.msgpack")
     return config, target, model, model_cfg, gparams, gcc_cfg, pre["target"]

@@ -29,7 +29,7 @@ from geoadapt_jax.eval.analysis import eval_protocol as _protocol_of
 from geoadapt_jax.eval.analysis import pseudo_label_distances, top1_pr
 from geoadapt_jax.workdir import Run, jax_to_numpy, load_params, read_json, save_params, tree_digest, write_json
 
-__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "open_dataset",
+__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "model_configs", "open_dataset",
            "plan_stages", "resolved_sections", "run_experiment", "save_params", "stage_config"]
 
 log = logging.getLogger("geoadapt_jax.pipeline")
@@ -67,7 +67,7 @@ def resolved_sections(config) -> dict:
     from geoadapt_jax.train import config as tc
     from geoadapt_jax.train.gcc_stage import gcc_config_of
 
-    model_cfg, pre, gcc_cfg = _configs(config)
+    model_cfg, pre, gcc_cfg = model_configs(config)
     aug = tc.augment_config_of(config)
     out = {name: tc.resolve(config, name) for name in ("pretrain", "pseudo", "adapt", "eval")}
     out["gcc"] = {**gcc_config_of(stage_config(config, "source"))[1], **dataclasses.asdict(gcc_cfg)}
@@ -77,7 +77,8 @@ def resolved_sections(config) -> dict:
     return out
 
 
-def _configs(config):
+def model_configs(config):
+    """(models.ModelConfig, {"source"|"target": data.PreprocessConfig}, gcc.GCCConfig) of an experiment config."""
     from geoadapt_jax import gcc
     from geoadapt_jax.data import PreprocessConfig
     from geoadapt_jax.models import ModelConfig
@@ -185,13 +186,13 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
                            batch_size=int(config.embed_batch), seed=int(config.seed), desc="embed target")
     if jax.process_count() > 1:
         # Each process scores its own anchors and writes a part; process 0 merges them.
-        distributed.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
-                                       str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
-                                       alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
-                                       pair_chunk=int(p["pair_chunk"]))
+        pl.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
+                              str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
+                              alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
+                              pair_chunk=int(p["pair_chunk"]))
         distributed.sync("pseudo_label_parts")
         if distributed.is_main_process():
-            distributed.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
+            pl.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
         distributed.sync("pseudo_label_merged")
         labels = pl.PseudoLabels.load(out)
     else:
@@ -521,7 +522,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     from geoadapt_jax.train import config as tc
 
     t_start = time.perf_counter()
-    model_cfg, pre, gcc_cfg = _configs(config)
+    model_cfg, pre, gcc_cfg = model_configs(config)
     stage_cfgs = tc.stage_configs(config)  # typed and validated once, before any data is read
     write_json(run.workdir / "config.json", json.loads(config.to_json_best_effort()))
 
