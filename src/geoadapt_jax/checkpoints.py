@@ -35,6 +35,7 @@ import numpy as np
 import geoadapt_jax
 from geoadapt_jax.data.preprocess import PreprocessConfig
 from geoadapt_jax.gcc import GCCConfig, init_gcc
+from geoadapt_jax.gcc import from_config as gcc_from_config
 from geoadapt_jax.models import ModelConfig, init_model
 from geoadapt_jax.train.checkpoint import META_FILE, CheckpointManager, read_checkpoint_meta
 
@@ -81,10 +82,7 @@ class Bundle(NamedTuple):
 def _gcc_cfg_from(d: dict | None) -> GCCConfig | None:
     if d is None:
         return None
-    d = dict(d)
-    if "hidden" in d:
-        d["hidden"] = tuple(d["hidden"])
-    return GCCConfig(**d)
+    return gcc_from_config(d)  # tuples "hidden"; drops host-tuning keys of older bundles
 
 
 def _preprocess_from(d: dict) -> PreprocessConfig:

@@ -75,8 +75,8 @@ from geoadapt_jax import gcc as gcc_lib
 from geoadapt_jax.checkpoints import Bundle, load_bundle, save_bundle
 from geoadapt_jax.data.preprocess import preprocess_scan
 from geoadapt_jax.models import embed
-from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, correspondences, fit_transform,
-                                       fpfh_features, inlier_spread, refine_icp)
+from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, fit_transform, fpfh_features,
+                                       inlier_spread, refine_icp)
 
 __all__ = [
     "Candidate",
@@ -306,30 +306,11 @@ def _quality_reference(ok, quality) -> tuple[float, float]:
 
 
 # ----------------------------------------------------------------------------- verification (jitted)
-def _verify_one(qx, qf, qm, cx, cf, cm, gcc_cfg, reg_cfg):
-    ca, cb, corr_mask, e, m = correspondences(qx, qf, qm, cx, cf, cm, gcc_cfg)
-    profile = gcc_lib.inlier_profile(e, corr_mask, sort=gcc_cfg.sort, scale=gcc_cfg.scale)
-    count = jnp.maximum(jnp.sum(corr_mask), 1).astype(jnp.float32)
-    sgv = jnp.dot(e, m @ e) / count
-    # x_query = T x_candidate: the candidate is cloud b of the registration.
-    t, w, n_in = fit_transform(ca, cb, corr_mask, e, reg_cfg)
-    return profile, sgv, t, n_in, inlier_spread(ca, w)
-
-
-def _verify_reference(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
-    """The direct composition of the one-pair functions (correspondences -> profile -> fit) under
-    vmap: what `_verify` computes, kept as its test oracle."""
-    one = functools.partial(_verify_one, q_xyz, q_feat, q_mask, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
-    profile, sgv, t, n_in, spread = jax.vmap(one)(c_xyz, c_feat, c_mask)
-    valid = None if c_valid is None else jnp.asarray(c_valid, bool)[None]
-    beta = jax.nn.sigmoid(gcc_lib.candidate_logits(gcc_params, profile[None], sgv[None], gcc_cfg, valid))[0]
-    return beta, sgv, t, n_in, spread
-
-
 def _verify(gcc_params, q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, c_valid, gcc_cfg, reg_cfg):
     # The GCC's own fast path (gcc.verify: the query's kept rows, lengths and feature matching
     # are shared by all K candidates) returns the correspondences and their eigenvector; the
-    # transform is fitted on those, as `_verify_reference` does on its own.
+    # transform is fitted on those, as `geoadapt_jax.testing.verify_candidates_reference` does on
+    # its own.
     v = gcc_lib.verify(q_xyz, q_feat, q_mask, c_xyz, c_feat, c_mask, gcc_params, c_valid, config=gcc_cfg,
                        with_inliers=True)
     inl = v.inliers
@@ -929,7 +910,7 @@ class LoopClosureIndex:
                 for name in z.files:
                     layer, leaf = name.split("/")
                     params.setdefault(layer, {})[leaf] = jnp.asarray(z[name])
-            gcc = (gcc_lib.GCCConfig(**g), params)
+            gcc = (gcc_lib.from_config(g), params)  # drops host-tuning keys of older indexes
         idx = cls(bundle, gcc=gcc, **st)
         with np.load(os.path.join(directory, "arrays.npz")) as z:
             if z["feat"].shape[2:] != idx._store.feat.shape[2:] or z["xyz"].shape[1:2] != idx._store.xyz.shape[1:2]:

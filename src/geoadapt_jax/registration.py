@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geoadapt_jax.gcc import GCCConfig, consistency_matrix, leading_eigenvector, match_features, select_correspondences
+from geoadapt_jax.gcc import GCCConfig, consistency_matrix, pair_correspondences
 
 __all__ = [
     "RegistrationConfig",
@@ -126,17 +126,13 @@ def correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg: GCCCo
       cb: [K, 3] float32 their matched points of b.
       corr_mask: [K] bool, filled slots.
       e: [K] float32 leading eigenvector of the consistency matrix (0 in empty slots).
-      m: [K, K] float32 consistency matrix (for the SGV score e^T M e / K_valid).
+      m: [K, K] float32 consistency matrix (the SGV score e^T M e / K_valid is
+        `gcc.pair_correspondences(...).score`).
     """
-    idx, valid, d2 = match_features(feat_a, feat_b, mask_a, mask_b, mutual=gcc_cfg.mutual)
-    rows_a, rows_b, corr_mask = select_correspondences(idx, valid, gcc_cfg.num_corr, dist2=d2, method=gcc_cfg.selection)
-    ma = jnp.asarray(mask_a, bool)
-    mb = jnp.asarray(mask_b, bool)
-    ca = jnp.where(ma[:, None], jnp.asarray(xyz_a, jnp.float32), 0.0)[rows_a]
-    cb = jnp.where(mb[:, None], jnp.asarray(xyz_b, jnp.float32), 0.0)[rows_b]
-    m = consistency_matrix(ca, cb, gcc_cfg.d_thr, corr_mask)
-    e = leading_eigenvector(m, gcc_cfg.num_iters, corr_mask)
-    return ca, cb, corr_mask, e, m
+    c = pair_correspondences(jnp.asarray(xyz_a, jnp.float32), feat_a, mask_a, jnp.asarray(xyz_b, jnp.float32),
+                             feat_b, mask_b, gcc_cfg)
+    m = consistency_matrix(c.xyz_a, c.xyz_b, gcc_cfg.d_thr, c.mask)
+    return c.xyz_a, c.xyz_b, c.mask, c.eigenvector, m
 
 
 def inlier_weights(e, corr_mask, inlier_threshold: float = 0.5, top_fraction: float = 1.0):
@@ -236,8 +232,9 @@ def estimate_relative_transform(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gc
       weights: [num_corr] float32 final inlier weights of the correspondence slots (0 = outlier).
       num_inliers: [] int32, number of slots with weight > 0 (after re-weighting).
     """
-    ca, cb, corr_mask, e, _ = correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
-    return fit_transform(ca, cb, corr_mask, e, reg_cfg)
+    c = pair_correspondences(jnp.asarray(xyz_a, jnp.float32), feat_a, mask_a, jnp.asarray(xyz_b, jnp.float32),
+                             feat_b, mask_b, gcc_cfg)
+    return fit_transform(c.xyz_a, c.xyz_b, c.mask, c.eigenvector, reg_cfg)
 
 
 def fit_transform(ca, cb, corr_mask, e, reg_cfg: RegistrationConfig = RegistrationConfig()):

@@ -9,7 +9,8 @@ the consistency matrix M of those correspondences, its leading eigenvector v by 
 fused into the score; candidates below rank k keep their places. Used for the
 ``source_only_sgv`` and ``geoadapt_sgv`` methods.
 
-The numerics are ``gcc.match_features``, ``gcc.select_correspondences`` and ``gcc.sgv_score``;
+The numerics are ``gcc.pair_correspondences`` (with ``num_corr``: the GCC's fast route) or
+``gcc.match_features``, ``gcc.select_correspondences`` and ``gcc.sgv_score``;
 this module only gathers pairs on the host, scores them in fixed-size jitted chunks (the last
 padded, so one compilation) and re-sorts.
 """
@@ -38,10 +39,8 @@ def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters,
     if num_corr is not None and block_size is None:
         # The GCC's fast dense route (only the first num_corr rows of the query are matched);
         # its score equals gcc.sgv_score on the same correspondences.
-        from geoadapt_jax.gcc.batched import _fast_pair_profile
-
         cfg = gcc.GCCConfig(num_corr=int(num_corr), d_thr=float(d_thr), num_iters=int(num_iters), sort=False, scale=False)
-        return _fast_pair_profile(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, cfg, with_score=True)[2]
+        return gcc.pair_correspondences(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, cfg, fast=True).score
     matched = gcc.match_features(feat_q, feat_c, mask_q, mask_c)
     idx, valid = matched[0], matched[1]
     if num_corr is None:

@@ -9,12 +9,12 @@ optimised with optax, checkpointed with orbax and passed through jit/vmap/grad u
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from geoadapt_jax.gcc import core
+from geoadapt_jax.gcc import _kernels, core
 
 
 CONTEXTS = ("none", "anchor")
@@ -41,11 +41,6 @@ class GCCConfig:
       selection: "first" (the first num_corr valid points of a; preprocessing shuffles clouds)
         or "best" (the num_corr matches of smallest feature distance); see
         `core.select_correspondences`.
-      chunk_size: pairs per chunk in `score_pairs`; None picks it from `memory_budget_mb`.
-      block_size: rows per block for the matrix-free path (M and feature distances recomputed
-        in row blocks, never held whole); None = dense [N, N] per pair. Worth it only when one
-        [N, N] float32 matrix is large against memory (N of about 8192 and more).
-      memory_budget_mb: working-set target of one chunk in `score_pairs` when chunk_size is None.
       context: "none" (the paper: beta of a pair from its own profile) or "anchor": a pair is
         read together with the other candidates of its anchor. The MLP then sees
         [e_hat, e_hat - median_k e_hat_k, log s, log s - median_k log s_k] (width
@@ -63,9 +58,6 @@ class GCCConfig:
     hidden: tuple[int, ...] = (64, 32)
     mutual: bool = False
     selection: str = "first"
-    chunk_size: int | None = None
-    block_size: int | None = None
-    memory_budget_mb: int = 256
     context: str = "none"
 
     def __post_init__(self):
@@ -79,25 +71,86 @@ class GCCConfig:
             raise ValueError(f"GCCConfig.selection must be 'first' or 'best', got {self.selection!r}")
         if self.context not in CONTEXTS:
             raise ValueError(f"GCCConfig.context must be one of {CONTEXTS}, got {self.context!r}")
-        if self.chunk_size is not None and self.chunk_size < 1:
-            raise ValueError(f"GCCConfig.chunk_size must be >= 1 or None, got {self.chunk_size}")
-        if self.block_size is not None and self.block_size < 1:
-            raise ValueError(f"GCCConfig.block_size must be >= 1 or None, got {self.block_size}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
+@dataclasses.dataclass(frozen=True)
+class GCCTuning:
+    """Host-side tuning of how the GCC's numbers are computed, never what they are (hashable).
+
+    Kept apart from `GCCConfig` so that it is not saved with a classifier and a change of it
+    does not change the config a classifier is known by. Functions that take it (`score_pairs`,
+    `score_candidate_sets`, `verify`, ...) read it as a static argument; None means the defaults.
+
+    Attributes:
+      chunk_size: pairs per chunk in `score_pairs`; None picks it from `memory_budget_mb`.
+      block_size: rows per block for the matrix-free path (M and feature distances recomputed
+        in row blocks, never held whole); None = dense [N, N] per pair. Worth it only when one
+        [N, N] float32 matrix is large against memory (N of about 8192 and more).
+      memory_budget_mb: working-set target of one chunk in `score_pairs` when chunk_size is None.
+    """
+
+    chunk_size: int | None = None
+    block_size: int | None = None
+    memory_budget_mb: int = 256
+
+    def __post_init__(self):
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"GCCTuning.chunk_size must be >= 1 or None, got {self.chunk_size}")
+        if self.block_size is not None and self.block_size < 1:
+            raise ValueError(f"GCCTuning.block_size must be >= 1 or None, got {self.block_size}")
+
+
+DEFAULT_TUNING = GCCTuning()
+# Keys of a config's "gcc" section (and of bundles written before GCCTuning existed) that are
+# host tuning, not classifier settings.
+TUNING_KEYS = frozenset(f.name for f in dataclasses.fields(GCCTuning))
+CONFIG_KEYS = frozenset(f.name for f in dataclasses.fields(GCCConfig)) | TUNING_KEYS
+
+
+def _items(cd):
+    return dict(cd.items()) if hasattr(cd, "items") else dict(cd)
+
+
 def from_config(cd: Mapping[str, Any] | None) -> GCCConfig:
-    """GCCConfig from an ml-collections ConfigDict (or dict); unknown keys are an error."""
+    """GCCConfig from an ml-collections ConfigDict (or dict); unknown keys are an error.
+
+    The host-tuning keys chunk_size / block_size / memory_budget_mb (GCCConfig fields before
+    `GCCTuning`; old bundles and config.json files carry them) are accepted and left out: read
+    them with `tuning_from_config`.
+    """
     if cd is None:
         return GCCConfig()
-    items = dict(cd.items()) if hasattr(cd, "items") else dict(cd)
+    items = _items(cd)
     names = {f.name for f in dataclasses.fields(GCCConfig)}
-    unknown = sorted(set(items) - names)
+    unknown = sorted(set(items) - names - TUNING_KEYS)
     if unknown:
         raise ValueError(f"gcc config: unknown keys {unknown}; expected a subset of {sorted(names)}")
+    items = {k: v for k, v in items.items() if k in names}
     if "hidden" in items:
         items["hidden"] = tuple(items["hidden"])
     return GCCConfig(**items)
+
+
+def tuning_from_config(cd: Mapping[str, Any] | None) -> GCCTuning:
+    """GCCTuning from the host-tuning keys of a "gcc" config section (other keys ignored)."""
+    if cd is None:
+        return DEFAULT_TUNING
+    return GCCTuning(**{k: v for k, v in _items(cd).items() if k in TUNING_KEYS})
+
+
+def tuning_or_default(tuning: GCCTuning | None) -> GCCTuning:
+    if tuning is None:
+        return DEFAULT_TUNING
+    if not isinstance(tuning, GCCTuning):
+        raise TypeError(f"tuning must be a gcc.GCCTuning or None, got {type(tuning).__name__}")
+    return tuning
+
+
+def blockwise(config: GCCConfig, tuning: GCCTuning | None) -> bool:
+    """True when the eigenvector is computed matrix-free (block_size < num_corr)."""
+    bs = tuning_or_default(tuning).block_size
+    return bs is not None and bs < config.num_corr
 
 
 def input_width(config: GCCConfig) -> int:
@@ -143,75 +196,112 @@ def gcc_logit(params, profile, config: GCCConfig):
     return h[..., 0]
 
 
-def _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
-    """(leading eigenvector [K], corr_mask [K], SGV score v^T M v / N_valid, rows_a [K], rows_b [K])
-    of one pair (rows: kept rows of a and their matched rows of b, 0 in empty slots)."""
+class Correspondences(NamedTuple):
+    """The GCC's correspondences of one pair and what it computes on them ([K] = num_corr slots;
+    leading axes added by vmap). Slot j pairs point rows_a[j] of a with point rows_b[j] of b."""
+
+    rows_a: jax.Array  # [K] int32 rows of cloud a (0 in empty slots)
+    rows_b: jax.Array  # [K] int32 matched rows of cloud b (0 in empty slots)
+    xyz_a: jax.Array  # [K, 3] float32 metres, the points of a (0 in empty slots)
+    xyz_b: jax.Array  # [K, 3] float32 metres, their matched points of b
+    mask: jax.Array  # [K] bool, filled slots (they come first)
+    eigenvector: jax.Array  # [K] float32 leading eigenvector of M (>= 0, unit norm, 0 in empty slots)
+    score: jax.Array  # () float32 SGV score v^T M v / N_valid
+
+
+def pair_correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig,
+                         tuning: GCCTuning | None = None, *, fast: bool = False) -> Correspondences:
+    """Correspondences, leading eigenvector and SGV score of one pair of clouds (vmap for many).
+
+    match_features -> select_correspondences -> gather -> consistency M -> power iteration ->
+    v^T M v / N_valid, with the config's num_corr, selection, mutual, d_thr and num_iters.
+
+    Args:
+      xyz_a: [Na, 3] float32, metres; feat_a: [Na, C] float32 local features; mask_a: [Na] bool
+        or None (all real).
+      xyz_b: [Nb, 3] float32, metres; feat_b: [Nb, C] float32; mask_b: [Nb] bool or None.
+      config: GCCConfig (static).
+      tuning: GCCTuning or None; its block_size switches to the matrix-free route.
+      fast: static; True takes the fused route of `score_pairs` / `verify` (the same numbers
+        within float32 rounding, several times faster on CPU); False (default) the direct
+        composition of the `core` functions. The matrix-free route has no fused form.
+
+    Returns:
+      `Correspondences`.
+    """
+    tuning = tuning_or_default(tuning)
+    ma = jnp.ones(xyz_a.shape[0], bool) if mask_a is None else jnp.asarray(mask_a, bool)
+    mb = jnp.ones(xyz_b.shape[0], bool) if mask_b is None else jnp.asarray(mask_b, bool)
+    if fast and tuning.block_size is None:
+        rows_a, rows_b, corr_mask, ca, cb = _kernels.fast_rows(xyz_a, feat_a, ma, xyz_b, feat_b, mb, config)
+        e, score = _kernels.fast_eigenvector(_kernels.lengths(ca), cb, corr_mask, config)
+        return Correspondences(rows_a, rows_b, ca.T, cb.T, corr_mask, e, score)
     idx, valid, d2 = core.match_features(
-        feat_a, feat_b, mask_a, mask_b, mutual=config.mutual, block_size=config.block_size
+        feat_a, feat_b, mask_a, mask_b, mutual=config.mutual, block_size=tuning.block_size
     )
     rows_a, rows_b, corr_mask = core.select_correspondences(
         idx, valid, config.num_corr, dist2=d2, method=config.selection
     )
     # Padded rows may hold anything; zero them before gathering so empty slots (row 0) are clean.
-    ma = jnp.ones(xyz_a.shape[0], bool) if mask_a is None else jnp.asarray(mask_a, bool)
-    mb = jnp.ones(xyz_b.shape[0], bool) if mask_b is None else jnp.asarray(mask_b, bool)
     ca = jnp.where(ma[:, None], jnp.asarray(xyz_a), 0.0)[rows_a]
     cb = jnp.where(mb[:, None], jnp.asarray(xyz_b), 0.0)[rows_b]
-    if config.block_size is not None and config.block_size < config.num_corr:
+    if blockwise(config, tuning):
         e = core.leading_eigenvector_blockwise(
-            ca, cb, config.d_thr, config.num_iters, corr_mask, block_size=config.block_size
+            ca, cb, config.d_thr, config.num_iters, corr_mask, block_size=tuning.block_size
         )
-        me = core.consistency_matvec(ca, cb, e, config.d_thr, corr_mask, block_size=config.block_size)
+        me = core.consistency_matvec(ca, cb, e, config.d_thr, corr_mask, block_size=tuning.block_size)
     else:
         m = core.consistency_matrix(ca, cb, config.d_thr, corr_mask)
         e = core.leading_eigenvector(m, config.num_iters, corr_mask)
         me = m @ e
-    count = jnp.maximum(jnp.sum(corr_mask), 1).astype(e.dtype)
-    return e, corr_mask, jnp.dot(e, me) / count, rows_a, rows_b
+    return Correspondences(rows_a, rows_b, ca, cb, corr_mask, e, core.spectral_score(e, me, corr_mask))
 
 
-def pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+def pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig,
+                           tuning: GCCTuning | None = None):
     """`pair_profile` plus the SGV score v^T M v / N_valid of the same correspondences.
 
     Returns (profile [num_corr] float32, corr_mask [num_corr] bool, score () float32).
     """
-    e, corr_mask, score, _, _ = _pair_eigenvector(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
-    return core.inlier_profile(e, corr_mask, sort=config.sort, scale=config.scale), corr_mask, score
+    c = pair_correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config, tuning)
+    return core.inlier_profile(c.eigenvector, c.mask, sort=config.sort, scale=config.scale), c.mask, c.score
 
 
-def pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+def pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig, tuning: GCCTuning | None = None):
     """Inlier profile of one pair of clouds (everything before the MLP).
 
     Args:
       xyz_a: [Na, 3] float32, metres; feat_a: [Na, C] float32 local features; mask_a: [Na] bool.
       xyz_b: [Nb, 3] float32, metres; feat_b: [Nb, C] float32; mask_b: [Nb] bool.
-      config: GCCConfig.
+      config: GCCConfig; tuning: GCCTuning or None (block_size: matrix-free route).
 
     Returns:
       profile: [num_corr] float32, the classifier's input.
       corr_mask: [num_corr] bool, filled correspondence slots.
     """
-    profile, corr_mask, _ = pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    profile, corr_mask, _ = pair_profile_and_score(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config, tuning)
     return profile, corr_mask
 
 
-def pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+def pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig,
+               tuning: GCCTuning | None = None):
     """Logit of `pair_likelihood` (use it with a from-logits BCE loss)."""
-    _require_no_context(config, "pair_logit")
-    profile, _ = pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config)
+    check_no_context(config, "pair_logit")
+    profile, _ = pair_profile(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config, tuning)
     return gcc_logit(params, profile, config)
 
 
-def pair_likelihood(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig):
+def pair_likelihood(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config: GCCConfig,
+                    tuning: GCCTuning | None = None):
     """Pair likelihood beta = sigmoid(f(e_hat)) that clouds a and b are a positive pair.
 
     Arguments as `pair_profile`, plus `params` from `init_gcc`. Returns a scalar float32 in
     (0, 1) (float32 rounds it to exactly 1.0 for logits above about 17).
     """
-    return jax.nn.sigmoid(pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config))
+    return jax.nn.sigmoid(pair_logit(params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, config, tuning))
 
 
-def _masked_median(x, valid):
+def masked_median(x, valid):
     """Median over the last axis of x [..., K] restricted to valid [..., K] (0 when none valid)."""
     big = jnp.finfo(x.dtype).max
     # The K // 2 + 1 smallest, ascending, hold both middle order statistics of any count of
@@ -244,9 +334,9 @@ def context_features(profiles, scores, valid=None):
         raise ValueError(f"context_features: expected profiles [A, K, N] and scores [A, K], got "
                          f"{profiles.shape} and {scores.shape}")
     valid = jnp.ones(scores.shape, bool) if valid is None else jnp.asarray(valid, bool)
-    med_p = _masked_median(jnp.swapaxes(profiles, 1, 2), valid[:, None, :])  # [A, N]
+    med_p = masked_median(jnp.swapaxes(profiles, 1, 2), valid[:, None, :])  # [A, N]
     ls = jnp.log(jnp.maximum(scores, 0.0) + _SCORE_EPS)
-    med_s = _masked_median(ls, valid)  # [A]
+    med_s = masked_median(ls, valid)  # [A]
     return jnp.concatenate([profiles, profiles - med_p[:, None, :], ls[..., None], (ls - med_s[:, None])[..., None]],
                            axis=-1)
 
@@ -262,7 +352,8 @@ def candidate_logits(params, profiles, scores, config: GCCConfig, valid=None):
     return gcc_logit(params, profiles, config)
 
 
-def _require_no_context(config: GCCConfig, name: str):
+def check_no_context(config: GCCConfig, name: str):
+    """Raise when config.context is not "none" (a pair alone has no anchor context)."""
     if config.context != "none":
         raise ValueError(f"{name}: GCCConfig.context={config.context!r} scores a pair relative to its anchor's "
                          "other candidates; use gcc.score_candidate_sets with the candidate set")

@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-# Added under the square root of squared lengths: sqrt(s + _SQRT_EPS) has a finite gradient at
+# Added under the square root of squared lengths: sqrt(s + SQRT_EPS) has a finite gradient at
 # s = 0 (coincident points, the diagonal) and shifts a length by at most 1e-6 m.
-_SQRT_EPS = 1e-12
+SQRT_EPS = 1e-12
 # Power-iteration denominator, as in spectral matching / SGV: v <- Mv / (||Mv|| + 1e-6).
-_POWER_EPS = 1e-6
+POWER_EPS = 1e-6
 # Smallest value of a valid slot in a scaled profile; keeps valid slots inside (0, 1].
 PROFILE_FLOOR = 1e-6
 
@@ -38,7 +38,7 @@ def _as_mask(mask, n):
     return jnp.asarray(mask).astype(bool)
 
 
-def _safe_norm(x, axis=-1):
+def safe_norm(x, axis=-1):
     """L2 norm with a zero (not NaN) gradient at x = 0."""
     sq = jnp.sum(x * x, axis=axis)
     pos = sq > 0
@@ -65,7 +65,7 @@ def _pairwise_lengths(x, y):
     for c in range(3):
         d = xt[c][:, None] - yt[c][None, :]
         s = s + d * d
-    return jnp.sqrt(s + _SQRT_EPS)
+    return jnp.sqrt(s + SQRT_EPS)
 
 
 def _consistency_rows(xa_rows, xb_rows, xyz_a, xyz_b, row_ids, d_thr):
@@ -149,14 +149,50 @@ def consistency_matvec(xyz_a, xyz_b, v, d_thr, mask=None, *, block_size=512):
     return out * fmask
 
 
-def _power_iteration(matvec, v0, num_iters):
-    """Static-count power iteration v <- Mv / (||Mv|| + 1e-6), differentiable."""
+def power_iteration(matrix_or_matvec, v0, *, num_iters=10):
+    """Static-count power iteration v <- A v / (||A v|| + 1e-6) from v0 (differentiable).
 
-    def body(_, v):
-        w = matvec(v)
-        return w / (_safe_norm(w) + _POWER_EPS)
+    The one power iteration of the GCC: every eigenvector (dense, matrix-free, fast route)
+    comes from here. As `optax.power_iteration`, the operator is either a matrix or a function.
 
-    return lax.fori_loop(0, int(num_iters), body, v0)
+    Args:
+      matrix_or_matvec: [N, N] float32 array A, or a function v [N] -> A v [N] (e.g. a
+        matrix-free product such as `consistency_matvec`, or a masked product).
+      v0: [N] float32 start vector (ones on the valid entries for the GCC).
+      num_iters: static int, number of steps; 0 returns v0 / (||v0|| + 1e-6).
+
+    Returns:
+      [N] float32, unit L2 norm up to the 1e-6 in the denominator; zeros stay zeros (no NaN).
+    """
+    if callable(matrix_or_matvec):
+        matvec = matrix_or_matvec
+    else:
+        a = jnp.asarray(matrix_or_matvec)
+
+        def matvec(v):
+            return a @ v
+
+    def normalise(w):
+        return w / (safe_norm(w) + POWER_EPS)
+
+    if int(num_iters) == 0:
+        return normalise(v0)
+    return lax.fori_loop(0, int(num_iters), lambda _, v: normalise(matvec(v)), v0)
+
+
+def spectral_score(v, mv, mask):
+    """SGV's score v^T M v / N_valid from an eigenvector and its product (the one place it is
+    written).
+
+    Args:
+      v: [N] float32 eigenvector (0 on masked slots); mv: [N] float32, M v (0 on masked slots).
+      mask: [N] bool valid slots.
+
+    Returns:
+      () float32; 0 when no slot is valid.
+    """
+    count = jnp.sum(jnp.asarray(mask).astype(v.dtype))
+    return jnp.dot(v, mv) / jnp.maximum(count, 1.0)
 
 
 def leading_eigenvector(m, num_iters=10, mask=None):
@@ -180,10 +216,7 @@ def leading_eigenvector(m, num_iters=10, mask=None):
     n = m.shape[0]
     mask = _as_mask(mask, n)
     m = jnp.where(mask[:, None] & mask[None, :], m, 0.0)
-    v0 = mask.astype(m.dtype)
-    if int(num_iters) == 0:
-        return v0 / (_safe_norm(v0) + _POWER_EPS)
-    return _power_iteration(lambda v: m @ v, v0, num_iters)
+    return power_iteration(m, mask.astype(m.dtype), num_iters=num_iters)
 
 
 def leading_eigenvector_blockwise(xyz_a, xyz_b, d_thr, num_iters=10, mask=None, *, block_size=512):
@@ -198,14 +231,11 @@ def leading_eigenvector_blockwise(xyz_a, xyz_b, d_thr, num_iters=10, mask=None, 
     xyz_a = jnp.asarray(xyz_a)
     n = xyz_a.shape[0]
     mask = _as_mask(mask, n)
-    v0 = mask.astype(xyz_a.dtype)
-    if int(num_iters) == 0:
-        return v0 / (_safe_norm(v0) + _POWER_EPS)
 
     def mv(v):
         return consistency_matvec(xyz_a, xyz_b, v, d_thr, mask, block_size=block_size)
 
-    return _power_iteration(mv, v0, num_iters)
+    return power_iteration(mv, mask.astype(xyz_a.dtype), num_iters=num_iters)
 
 
 def inlier_profile(e, mask=None, sort=True, scale=True):
@@ -276,7 +306,7 @@ def normalize_channels(feat, mask=None, eps=_NORMALIZE_EPS):
         raise ValueError(f"normalize_channels: expected feat [N, C], got shape {feat.shape}")
     mask = _as_mask(mask, feat.shape[0])
     feat = jnp.where(mask[:, None], feat, 0.0)
-    norm = _safe_norm(feat, axis=0)  # [C]; zero gradient (not NaN) for an all-zero channel
+    norm = safe_norm(feat, axis=0)  # [C]; zero gradient (not NaN) for an all-zero channel
     return feat / jnp.maximum(norm, eps)[None, :]
 
 
@@ -422,7 +452,6 @@ def sgv_score(xyz_a, xyz_b, mask=None, d_thr=0.4, num_iters=5, *, block_size=Non
     xyz_a = jnp.asarray(xyz_a)
     n = xyz_a.shape[0]
     mask = _as_mask(mask, n)
-    count = jnp.sum(mask).astype(xyz_a.dtype)
     if block_size is None or block_size >= n:
         m = consistency_matrix(xyz_a, xyz_b, d_thr, mask)
         v = leading_eigenvector(m, num_iters, mask)
@@ -430,4 +459,4 @@ def sgv_score(xyz_a, xyz_b, mask=None, d_thr=0.4, num_iters=5, *, block_size=Non
     else:
         v = leading_eigenvector_blockwise(xyz_a, xyz_b, d_thr, num_iters, mask, block_size=block_size)
         mv = consistency_matvec(xyz_a, xyz_b, v, d_thr, mask, block_size=block_size)
-    return jnp.dot(v, mv) / jnp.maximum(count, 1.0)
+    return spectral_score(v, mv, mask)

@@ -4,7 +4,7 @@
 each, with the caller's own local features (any width C) and masks. Both return a
 `Verification`: the SGV scores, the GCC's betas when parameters are given, and, on request, the
 inlier correspondences behind each score. They run the code the pipeline itself runs
-(`batched._candidate_set_outputs`: each query's kept rows, pairwise lengths and feature matching
+(`batched.candidate_set_outputs`: each query's kept rows, pairwise lengths and feature matching
 are shared by all its candidates), so the call a user writes is the fast one. Composing
 `match_features`, `select_correspondences` and `sgv_score` under `vmap` gives the same scores
 at a fraction of the speed (docs/gcc.md, "Reuse"); those primitives stay for research.
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from geoadapt_jax.gcc import batched, classifier
-from geoadapt_jax.gcc.classifier import GCCConfig
+from geoadapt_jax.gcc.classifier import GCCConfig, GCCTuning, tuning_or_default
 
 __all__ = ["Inliers", "Verification", "verify", "verify_batch"]
 
@@ -92,7 +92,7 @@ def _check(name, nlead, query, cands, valid, params, config):
 
 
 def _run(name, nlead, query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask, params, valid, config,
-         with_inliers):
+         tuning, with_inliers):
     lead, n, _, k, m = _check(name, nlead, (query_xyz, query_feat, query_mask), (cand_xyz, cand_feat, cand_mask),
                               valid, params, config)
     qm = jnp.ones(lead + (n,), bool) if query_mask is None else jnp.asarray(query_mask, bool)
@@ -105,7 +105,7 @@ def _run(name, nlead, query_xyz, query_feat, query_mask, cand_xyz, cand_feat, ca
         valid = None if valid is None else jnp.asarray(valid, bool)[None]
     elif valid is not None:
         valid = jnp.asarray(valid, bool)
-    out = batched._candidate_set_outputs(anchors, cands, config, with_profile=params is not None)
+    out = batched.candidate_set_outputs(anchors, cands, config, tuning, with_profile=params is not None)
     scores = out["scores"]
     betas = None
     if params is not None:
@@ -124,18 +124,19 @@ def _run(name, nlead, query_xyz, query_feat, query_mask, cand_xyz, cand_feat, ca
     return res
 
 
-_run_jit = jax.jit(_run, static_argnames=("name", "nlead", "config", "with_inliers"))
+_run_jit = jax.jit(_run, static_argnames=("name", "nlead", "config", "tuning", "with_inliers"))
 
 
-def _call(name, nlead, args, params, valid, config, with_inliers):
+def _call(name, nlead, args, params, valid, config, tuning, with_inliers):
     # Checked before jit: a non-GCCConfig would otherwise fail as an unhashable static argument.
     if not isinstance(config, GCCConfig):
         raise TypeError(f"{name}: config must be a gcc.GCCConfig, got {type(config).__name__}")
-    return _run_jit(name, nlead, *args, params, valid, config, bool(with_inliers))
+    return _run_jit(name, nlead, *args, params, valid, config, tuning_or_default(tuning), bool(with_inliers))
 
 
 def verify(query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask, params=None, valid=None, *,
-           config: GCCConfig = GCCConfig(), with_inliers: bool = False) -> Verification:
+           config: GCCConfig = GCCConfig(), tuning: GCCTuning | None = None,
+           with_inliers: bool = False) -> Verification:
     """Geometric verification of one query against K candidates -> `Verification` of [K] arrays.
 
     Args:
@@ -149,8 +150,9 @@ def verify(query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask, pa
       config: GCCConfig (static: one compilation per config and shapes). Read here: num_corr
         (correspondence slots: the first num_corr real points of the query, so shuffle or
         subsample clouds first), d_thr (metres; ~4 voxels: 1.2 m at 0.3-0.5 m voxels, 0.4 m at
-        0.1 m), num_iters, selection, mutual, block_size, and for betas sort, scale, context.
+        0.1 m), num_iters, selection, mutual, and for betas sort, scale, context.
         With params it must be the config the parameters were made for.
+      tuning: GCCTuning or None (static); block_size takes the matrix-free route.
       with_inliers: static; also return the correspondences and their eigenvector weights.
 
     Returns:
@@ -163,11 +165,12 @@ def verify(query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask, pa
     settings (float32 rounding); the query's share of the work is done once for all K.
     """
     return _call("gcc.verify", 0, (query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask), params,
-                 valid, config, with_inliers)
+                 valid, config, tuning, with_inliers)
 
 
 def verify_batch(query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask, params=None, valid=None, *,
-                 config: GCCConfig = GCCConfig(), with_inliers: bool = False) -> Verification:
+                 config: GCCConfig = GCCConfig(), tuning: GCCTuning | None = None,
+           with_inliers: bool = False) -> Verification:
     """`verify` for A queries, each against its own K candidates -> `Verification` of [A, K] arrays.
 
     Args:
@@ -179,4 +182,4 @@ def verify_batch(query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_ma
     query's, whatever A; the same numbers as `verify` per query.
     """
     return _call("gcc.verify_batch", 1, (query_xyz, query_feat, query_mask, cand_xyz, cand_feat, cand_mask), params,
-                 valid, config, with_inliers)
+                 valid, config, tuning, with_inliers)

@@ -118,9 +118,10 @@ def resolve(config, name: str) -> dict:
         import dataclasses
 
         from geoadapt_jax.gcc import GCCConfig
+        from geoadapt_jax.gcc.classifier import TUNING_KEYS
 
         d = dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
-        model_keys = {f.name for f in dataclasses.fields(GCCConfig)}
+        model_keys = {f.name for f in dataclasses.fields(GCCConfig)} | TUNING_KEYS
         sec = {k: v for k, v in d.items() if k not in model_keys}
     try:
         return merged(sec, DEFAULTS[name])

@@ -47,7 +47,7 @@ def gcc_config_of(config) -> tuple[gcc.GCCConfig, dict]:
     """(GCCConfig, training fields) from the config's "gcc" section (None: all defaults)."""
     sec = section(config, "gcc")
     d = {} if sec is None else dict(sec.to_dict() if hasattr(sec, "to_dict") else sec)
-    model_keys = {f.name for f in dataclasses.fields(gcc.GCCConfig)}
+    model_keys = {f.name for f in dataclasses.fields(gcc.GCCConfig)} | gcc.classifier.TUNING_KEYS
     train = resolve(config, "gcc")
     return gcc.from_config({k: v for k, v in d.items() if k in model_keys}), train
 
