@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from _own_data_scenes import REVISIT_OF, bundle_dir, rot_err_deg, scene  # noqa: F401  (fixtures)
 from geoadapt_jax import index as index_lib
+from geoadapt_jax import testing
 from geoadapt_jax.checkpoints import load_bundle
 from geoadapt_jax.io import read_kitti_bin
 
@@ -198,7 +199,7 @@ def test_measure_candidates_matches_the_one_pair_composition(filled):
     args = (idx.gcc_params, xyz, feat, mask, s.xyz[rows], s.feat[rows], s.mask[rows], valid)
     kw = dict(gcc_cfg=idx.gcc_cfg, reg_cfg=idx.registration)
     fast = index_lib.measure_candidates(*args, **kw)
-    ref = jax.jit(index_lib._verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))(*args, **kw)
+    ref = jax.jit(testing.verify_candidates_reference, static_argnames=("gcc_cfg", "reg_cfg"))(*args, **kw)
     # float32 rounding differs between the two routes: a weight at the inlier threshold may flip.
     for name, a, b, tol in zip(("beta", "sgv", "T", "inliers", "spread"), fast, ref, (1e-5, 1e-5, 2e-2, 1, 2e-2)):
         np.testing.assert_allclose(np.asarray(a)[valid], np.asarray(b)[valid], atol=tol, err_msg=name)

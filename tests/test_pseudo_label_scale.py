@@ -12,7 +12,7 @@ import pytest
 from _paths import REPO_ROOT
 from geoadapt_jax import gcc
 from geoadapt_jax import pseudo_labels as pl
-from geoadapt_jax.gcc import batched
+from geoadapt_jax import testing
 
 sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
 import pseudo_label_scale as bench  # noqa: E402
@@ -31,9 +31,9 @@ def _tied(rng, shape):
 def test_blocked_argmin_equals_numpy_first_index(m, block):
     rng = np.random.default_rng(m * 31 + block)
     s = _tied(rng, (3, m, 37))  # reduced along axis 1 (and axis 0 of one slice)
-    got = np.asarray(jax.jit(lambda x: batched._first_argmin_blocked(x, 1, block))(jnp.asarray(s)))
+    got = np.asarray(jax.jit(lambda x: testing.first_argmin_blocked(x, 1, block))(jnp.asarray(s)))
     np.testing.assert_array_equal(got, np.argmin(s, axis=1))
-    got0 = np.asarray(jax.jit(lambda x: batched._first_argmin_blocked(x, 0, block))(jnp.asarray(s[1])))
+    got0 = np.asarray(jax.jit(lambda x: testing.first_argmin_blocked(x, 0, block))(jnp.asarray(s[1])))
     np.testing.assert_array_equal(got0, np.argmin(s[1], axis=0))
     if m > 1:  # control: the last index among ties is another answer on these inputs
         last = m - 1 - np.argmin(s[:, ::-1], axis=1)
@@ -41,12 +41,12 @@ def test_blocked_argmin_equals_numpy_first_index(m, block):
 
 
 def test_blocked_argmin_is_the_matching_default_and_agrees_with_the_tournament():
-    assert batched._ARGMIN_BLOCK > 1
+    assert testing.kernel_sizes()[0] > 1
     rng = np.random.default_rng(5)
     prod = rng.normal(size=(4, 1000, 48)).astype(np.float32)
     prod[:, 500] = prod[:, 17]  # exact ties across blocks
-    a = jax.jit(lambda x: batched._first_argmin_blocked(x, 1))(prod)
-    b = jax.jit(lambda x: batched._first_argmin_rows(x, 1))(prod)
+    a = jax.jit(lambda x: testing.first_argmin_blocked(x, 1))(prod)
+    b = jax.jit(lambda x: testing.first_argmin_rows(x, 1))(prod)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(a), np.argmin(prod, axis=1))
 
@@ -194,14 +194,12 @@ def test_match_points_matches_against_the_first_rows_of_each_candidate():
 
 @pytest.mark.parametrize("k", [1, 2, 5, 50])
 def test_masked_median_equals_numpy_median_of_the_valid_entries(k):
-    from geoadapt_jax.gcc import classifier
-
     rng = np.random.default_rng(k)
     x = rng.integers(-3, 4, size=(6, 9, k)).astype(np.float32) * 0.5  # ties
     valid = rng.uniform(size=(6, 9, k)) > 0.3
     valid[0, 0] = False  # no valid entry: 0
     valid[0, 1] = True
-    got = np.asarray(jax.jit(classifier._masked_median)(jnp.asarray(x), jnp.asarray(valid)))
+    got = np.asarray(jax.jit(testing.masked_median)(jnp.asarray(x), jnp.asarray(valid)))
     want = np.array([[np.median(x[i, j][valid[i, j]].astype(np.float64)) if valid[i, j].any() else 0.0
                       for j in range(9)] for i in range(6)])
     np.testing.assert_array_equal(got, want.astype(np.float32))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from geoadapt_jax import gcc
+from geoadapt_jax import gcc, testing
+from geoadapt_jax.gcc import batched
 
 
 def _batches(rng, p, n, c=8):
@@ -27,7 +28,7 @@ def _batches(rng, p, n, c=8):
 
 
 CFG = gcc.GCCConfig(num_corr=40, d_thr=1.0, num_iters=10)
-_score = jax.jit(gcc.score_pairs, static_argnames="config")
+_score = jax.jit(gcc.score_pairs, static_argnames=("config", "tuning"))
 
 
 def test_score_pairs_matches_per_pair_loop_and_chunking():
@@ -40,9 +41,9 @@ def test_score_pairs_matches_per_pair_loop_and_chunking():
     whole = np.asarray(_score(params, ba, bb, config=CFG))
     np.testing.assert_allclose(whole, loop, rtol=1e-5, atol=1e-6)
     assert len(set(np.round(whole, 5))) > 3  # pairs really differ
-    chunked = np.asarray(_score(params, ba, bb, config=dataclasses.replace(CFG, chunk_size=3)))  # 3+3+1 (padded)
+    chunked = np.asarray(_score(params, ba, bb, config=CFG, tuning=gcc.GCCTuning(chunk_size=3)))  # 3+3+1 (padded)
     np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6)
-    blocked = np.asarray(_score(params, ba, bb, config=dataclasses.replace(CFG, chunk_size=2, block_size=16)))
+    blocked = np.asarray(_score(params, ba, bb, config=CFG, tuning=gcc.GCCTuning(chunk_size=2, block_size=16)))
     np.testing.assert_allclose(blocked, whole, rtol=1e-4, atol=1e-5)
 
 
@@ -72,16 +73,16 @@ def test_score_pairs_sharded_over_devices(cpu_devices):
     rng = np.random.default_rng(2)
     ba, bb = _batches(rng, 8, 48)
     params = gcc.init_gcc(jax.random.key(0), CFG)
-    cfg = dataclasses.replace(CFG, chunk_size=4)
-    want = np.asarray(_score(params, ba, bb, config=cfg))
+    cfg, tuning = CFG, gcc.GCCTuning(chunk_size=4)
+    want = np.asarray(_score(params, ba, bb, config=cfg, tuning=tuning))
     mesh = Mesh(np.array(cpu_devices), ("pairs",))
     shard = NamedSharding(mesh, PartitionSpec("pairs"))
     sa = jax.device_put(ba, shard)
     sb = jax.device_put(bb, shard)
-    f = jax.jit(gcc.score_pairs, static_argnames="config", out_shardings=shard)
-    got = f(params, sa, sb, config=cfg)
+    f = jax.jit(gcc.score_pairs, static_argnames=("config", "tuning"), out_shardings=shard)
+    got = f(params, sa, sb, config=cfg, tuning=tuning)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
-    hlo = f.lower(params, sa, sb, config=cfg).compile().as_text()
+    hlo = f.lower(params, sa, sb, config=cfg, tuning=tuning).compile().as_text()
     assert "all-gather" not in hlo and "all-to-all" not in hlo  # each device scores its own pairs
 
 
@@ -92,12 +93,13 @@ def test_memory_bound_at_4096_points_50_pairs():
     spec = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
     batch = {"xyz": spec(p, n, 3), "feat": spec(p, n, c), "mask": jax.ShapeDtypeStruct((p, n), jnp.bool_)}
     params = jax.eval_shape(lambda: gcc.init_gcc(jax.random.key(0), cfg))
-    assert gcc.auto_chunk_size(p, n, n, cfg) < p  # the default really chunks here
+    assert testing.auto_chunk_size(p, n, n, cfg) < p  # the default really chunks here
     mem = jax.jit(gcc.score_pairs, static_argnames="config").lower(params, batch, batch, config=cfg).compile().memory_analysis()
     assert mem.temp_size_in_bytes < (1 << 30), mem.temp_size_in_bytes
     # Control: one unchunked chunk of 50 pairs would need far more.
-    big = dataclasses.replace(cfg, chunk_size=50)
-    mem_big = jax.jit(gcc.score_pairs, static_argnames="config").lower(params, batch, batch, config=big).compile().memory_analysis()
+    big = gcc.GCCTuning(chunk_size=50)
+    mem_big = jax.jit(gcc.score_pairs, static_argnames=("config", "tuning")).lower(
+        params, batch, batch, config=cfg, tuning=big).compile().memory_analysis()
     assert mem_big.temp_size_in_bytes > 2 * mem.temp_size_in_bytes
 
 
@@ -105,7 +107,7 @@ def test_sgv_scores_match_per_pair():
     rng = np.random.default_rng(3)
     ba, bb = _batches(rng, 6, 32)
     mask = ba["mask"] & bb["mask"]
-    got = np.asarray(jax.jit(lambda a, b, m: gcc.sgv_scores(a, b, m, 1.0, 5, chunk_size=4))(ba["xyz"], bb["xyz"], mask))
+    got = np.asarray(jax.jit(lambda a, b, m: batched.sgv_scores(a, b, m, 1.0, 5, chunk_size=4))(ba["xyz"], bb["xyz"], mask))
     want = [float(gcc.sgv_score(ba["xyz"][i], bb["xyz"][i], mask[i], 1.0, 5)) for i in range(6)]
     np.testing.assert_allclose(got, want, rtol=1e-5)
     assert got[0] > 3 * got[1]  # pair 0 is half inliers, pair 1 has no geometry
@@ -128,11 +130,5 @@ def test_candidate_set_memory_bound_at_4096_points_50_candidates():
 
     used = temp()
     assert used < (1 << 30), used
-    from geoadapt_jax.gcc import batched
-
-    saved = batched._MATCH_BYTES
-    try:
-        batched._MATCH_BYTES = k * n * n * 4
+    with testing.kernel_settings(match_bytes=k * n * n * 4):
         assert temp() > 2 * used
-    finally:
-        batched._MATCH_BYTES = saved

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc
+from geoadapt_jax.gcc import batched, classifier
 
 
 def _rotation(rng):
@@ -35,7 +36,7 @@ CFG = gcc.GCCConfig(num_corr=48, d_thr=1.0, num_iters=10)
 
 # Jitted once for the module: eager op-by-op dispatch (with NaN checks on) is slow.
 _likelihood = jax.jit(gcc.pair_likelihood, static_argnames="config")
-_profile = jax.jit(gcc.pair_profile, static_argnames="config")
+_profile = jax.jit(classifier.pair_profile, static_argnames="config")
 
 
 @pytest.fixture
@@ -122,7 +123,7 @@ def test_gradients_finite_also_fully_masked(params):
     xa, fa, ma, xb, fb, mb = _clouds(rng)
 
     def loss(p, xa, xb, ma, mb):
-        return gcc.pair_logit(p, xa, fa, ma, xb, fb, mb, CFG)
+        return classifier.pair_logit(p, xa, fa, ma, xb, fb, mb, CFG)
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
     for m in (ma, jnp.zeros(48, bool)):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc
+from geoadapt_jax.gcc import batched, classifier
 from geoadapt_jax import pseudo_labels as pl
 
 CFG = gcc.GCCConfig(num_corr=40, d_thr=1.0, num_iters=10)
@@ -93,7 +94,7 @@ def test_profiles_and_scores_equal_one_pair_functions():
          "mask": jnp.asarray(mask[[0, 0, 2, 4, 1, 3]])}
     b = {"xyz": jnp.asarray(xyz[[2, 1, 4, 0, 3, 5]]), "feat": jnp.asarray(feat[[2, 1, 4, 0, 3, 5]]),
          "mask": jnp.asarray(mask[[2, 1, 4, 0, 3, 5]])}
-    prof, cm, score = jax.jit(gcc.pair_profiles_and_scores, static_argnums=2)(a, b, CFG)
+    prof, cm, score = jax.jit(batched.pair_profiles_and_scores, static_argnums=2)(a, b, CFG)
     want_prof, _ = gcc.pair_profiles(a, b, CFG)
     np.testing.assert_allclose(np.asarray(prof), np.asarray(want_prof), rtol=1e-4, atol=1e-5)
     for i in range(6):
@@ -101,7 +102,7 @@ def test_profiles_and_scores_equal_one_pair_functions():
         ra, rb, m = gcc.select_correspondences(idx, valid, CFG.num_corr)
         want = gcc.sgv_score(a["xyz"][i][ra], b["xyz"][i][rb], m, CFG.d_thr, CFG.num_iters)
         np.testing.assert_allclose(float(score[i]), float(want), rtol=1e-5)
-        _, _, ref = gcc.pair_profile_and_score(a["xyz"][i], a["feat"][i], a["mask"][i], b["xyz"][i], b["feat"][i],
+        _, _, ref = classifier.pair_profile_and_score(a["xyz"][i], a["feat"][i], a["mask"][i], b["xyz"][i], b["feat"][i],
                                                b["mask"][i], CFG)
         np.testing.assert_allclose(float(ref), float(want), rtol=1e-5)
     s = np.asarray(score)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geoadapt_jax import gcc
+from geoadapt_jax import gcc, testing
 from geoadapt_jax.gcc import batched, core
 
 
@@ -33,33 +33,33 @@ def _batches(rng, p, na, nb, c=8, poison=False):
             {"xyz": f32(xb), "feat": f32(fb), "mask": jnp.asarray(mb)})
 
 
-_fast = jax.jit(gcc.score_pairs, static_argnames="config")
-_ref = jax.jit(batched._score_pairs_reference, static_argnames="config")
+_fast = jax.jit(gcc.score_pairs, static_argnames=("config", "tuning"))
+_ref = jax.jit(testing.score_pairs_reference, static_argnames=("config", "tuning"))
 
 BASE = gcc.GCCConfig(num_corr=48, d_thr=1.2, num_iters=10)
 
 
 @pytest.mark.parametrize(
-    "cfg, na, nb",
+    "cfg, tuning, na, nb",
     [
-        (BASE, 48, 48),
-        (BASE, 80, 64),  # num_corr < Na: only the kept rows are matched
-        (BASE, 32, 40),  # num_corr > Na: empty slots
-        (dataclasses.replace(BASE, chunk_size=3), 48, 48),  # 7 pairs = 3 + 3 + 1 (padded)
-        (dataclasses.replace(BASE, selection="best"), 64, 48),
-        (dataclasses.replace(BASE, mutual=True), 48, 56),
-        (dataclasses.replace(BASE, sort=False, scale=False, num_iters=3), 48, 48),
-        (dataclasses.replace(BASE, num_iters=0), 48, 48),
+        (BASE, None, 48, 48),
+        (BASE, None, 80, 64),  # num_corr < Na: only the kept rows are matched
+        (BASE, None, 32, 40),  # num_corr > Na: empty slots
+        (BASE, gcc.GCCTuning(chunk_size=3), 48, 48),  # 7 pairs = 3 + 3 + 1 (padded)
+        (dataclasses.replace(BASE, selection="best"), None, 64, 48),
+        (dataclasses.replace(BASE, mutual=True), None, 48, 56),
+        (dataclasses.replace(BASE, sort=False, scale=False, num_iters=3), None, 48, 48),
+        (dataclasses.replace(BASE, num_iters=0), None, 48, 48),
     ],
 )
-def test_fast_matches_reference(cfg, na, nb):
+def test_fast_matches_reference(cfg, tuning, na, nb):
     ba, bb = _batches(np.random.default_rng(na + nb), 7, na, nb)
     params = gcc.init_gcc(jax.random.key(1), cfg)
-    want = np.asarray(_ref(params, ba, bb, config=cfg))
-    got = np.asarray(_fast(params, ba, bb, config=cfg))
+    want = np.asarray(_ref(params, ba, bb, config=cfg, tuning=tuning))
+    got = np.asarray(_fast(params, ba, bb, config=cfg, tuning=tuning))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
-    pf, mf = gcc.pair_profiles(ba, bb, cfg)
-    pr, mr = batched._profiles(ba, bb, cfg, fast=False)
+    pf, mf = gcc.pair_profiles(ba, bb, cfg, tuning)
+    pr, mr = testing.pair_profiles_reference(ba, bb, cfg, tuning)
     np.testing.assert_array_equal(np.asarray(mf), np.asarray(mr))
     np.testing.assert_allclose(np.asarray(pf), np.asarray(pr), rtol=1e-5, atol=1e-6)
     if cfg.num_iters > 0:
@@ -93,7 +93,7 @@ def test_fast_gradients_match_reference():
         return jnp.sum(fn(p, {**ba, "xyz": xyz_a}, bb, cfg) ** 2)
 
     g_fast = jax.jit(jax.grad(lambda x, p: loss(gcc.score_pairs, x, p), argnums=(0, 1)))(ba["xyz"], params)
-    g_ref = jax.jit(jax.grad(lambda x, p: loss(batched._score_pairs_reference, x, p), argnums=(0, 1)))(ba["xyz"], params)
+    g_ref = jax.jit(jax.grad(lambda x, p: loss(testing.score_pairs_reference, x, p), argnums=(0, 1)))(ba["xyz"], params)
     gx_f, gx_r = np.asarray(g_fast[0]), np.asarray(g_ref[0])
     assert np.all(np.isfinite(gx_f)) and np.abs(gx_r).max() > 1e-6
     np.testing.assert_allclose(gx_f, gx_r, rtol=1e-3, atol=1e-6 * np.abs(gx_r).max())
@@ -108,10 +108,10 @@ def test_int_sort_equals_float_sort_with_its_derivative():
     e[40:] = 0.0
     e = jnp.asarray(e)
     ref = lambda x: -jnp.sort(-x)  # noqa: E731
-    np.testing.assert_array_equal(np.asarray(batched._sort_desc_nonneg(e)), np.asarray(ref(e)))
-    assert np.all(np.diff(np.asarray(batched._sort_desc_nonneg(e))) <= 0)
+    np.testing.assert_array_equal(np.asarray(testing.sort_desc_nonneg(e)), np.asarray(ref(e)))
+    assert np.all(np.diff(np.asarray(testing.sort_desc_nonneg(e))) <= 0)
     w = jnp.asarray(rng.normal(size=64).astype(np.float32))
-    g = jax.grad(lambda x: jnp.dot(w, batched._sort_desc_nonneg(x) ** 2))(e)
+    g = jax.grad(lambda x: jnp.dot(w, testing.sort_desc_nonneg(x) ** 2))(e)
     g_ref = jax.grad(lambda x: jnp.dot(w, ref(x) ** 2))(e)
     np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-6)
 
@@ -120,7 +120,7 @@ def test_int_sort_equals_float_sort_with_its_derivative():
 def test_first_rows_equal_select_correspondences(num_corr):
     valid = jnp.asarray(np.random.default_rng(num_corr).uniform(size=30) > 0.4)
     idx = jnp.arange(30, dtype=jnp.int32)[::-1]
-    rows, mask = batched._first_rows(valid, num_corr)
+    rows, mask = testing.first_rows(valid, num_corr)
     rows_ref, _, mask_ref = core.select_correspondences(idx, valid, num_corr)
     np.testing.assert_array_equal(np.asarray(rows), np.asarray(rows_ref))
     np.testing.assert_array_equal(np.asarray(mask), np.asarray(mask_ref))
@@ -128,12 +128,12 @@ def test_first_rows_equal_select_correspondences(num_corr):
 
 def test_default_chunks_are_cache_sized_and_no_recompile():
     cfg = gcc.GCCConfig(num_corr=256)
-    assert gcc.auto_chunk_size(50, 256, 256, cfg) == 4  # 4 x 256 KiB of M
-    assert gcc.auto_chunk_size(50, 1024, 1024, dataclasses.replace(cfg, num_corr=1024)) == 1
-    assert gcc.auto_chunk_size(50, 256, 256, dataclasses.replace(cfg, chunk_size=50)) == 50
+    assert testing.auto_chunk_size(50, 256, 256, cfg) == 4  # 4 x 256 KiB of M
+    assert testing.auto_chunk_size(50, 1024, 1024, dataclasses.replace(cfg, num_corr=1024)) == 1
+    assert testing.auto_chunk_size(50, 256, 256, cfg, gcc.GCCTuning(chunk_size=50)) == 50
     # The matrix-free path keeps the memory-budget chunking.
-    blk = dataclasses.replace(cfg, block_size=64)
-    assert gcc.auto_chunk_size(50, 256, 256, blk) == batched._budget_chunk_size(50, 256, 256, blk) > 4
+    blk = gcc.GCCTuning(block_size=64)
+    assert testing.auto_chunk_size(50, 256, 256, cfg, blk) == testing.budget_chunk_size(50, 256, 256, cfg, blk) > 4
     ba, bb = _batches(np.random.default_rng(9), 5, 48, 48)
     params = gcc.init_gcc(jax.random.key(0), BASE)
     traces = []
@@ -164,7 +164,7 @@ def test_fast_matching_breaks_ties_like_match_features():
     mb[2] = False   # masked: never matched, so 12 must win
     want, _, _ = gcc.match_features(fa, fb, None, mb)
     fbz = np.where(mb[:, None], fb, 0.0).astype(np.float32)
-    got = jax.jit(batched._nearest_in_b)(fa, fbz, mb)
+    got = jax.jit(testing.nearest_in_b)(fa, fbz, mb)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert int(got[5]) == 12
 
@@ -178,7 +178,7 @@ def test_tournament_argmin_equals_numpy_first_index(m):
     s[:, 0] = 7.0  # a whole column tied
     s[-1, 1] = -1.0
     s[0, 2] = s[-1, 2] = -2.0
-    got = np.asarray(jax.jit(batched._first_argmin_rows)(jnp.asarray(s)))
+    got = np.asarray(jax.jit(testing.first_argmin_rows)(jnp.asarray(s)))
     np.testing.assert_array_equal(got, np.argmin(s, axis=0))
     # Control: the last index among ties is a different answer on these inputs.
     if m > 1:
@@ -211,7 +211,7 @@ def test_candidate_sets_share_the_anchor_exactly(cfg, na, nb):
         cands = {k: v.reshape((a_n, k_n) + v.shape[1:]) for k, v in bb.items()}  # anchor 2 fully masked (_batches)
         prof, score = jax.jit(gcc.candidate_set_profiles, static_argnums=2)(ba, cands, cfg)
         rep = {k: jnp.repeat(v, k_n, axis=0) for k, v in ba.items()}
-        want_prof, want_cm, want_score = jax.jit(gcc.pair_profiles_and_scores, static_argnums=2)(rep, bb, cfg)
+        want_prof, want_cm, want_score = jax.jit(batched.pair_profiles_and_scores, static_argnums=2)(rep, bb, cfg)
         np.testing.assert_allclose(np.asarray(prof).reshape(a_n * k_n, -1), np.asarray(want_prof), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(np.asarray(score).reshape(-1), np.asarray(want_score), rtol=1e-5, atol=1e-7)
         assert np.all(np.isfinite(np.asarray(prof)))

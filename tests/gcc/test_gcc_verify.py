@@ -111,29 +111,31 @@ def test_without_params_scores_only_and_same_scores():
     assert np.abs(np.asarray(b.betas) - np.asarray(c.betas)).max() > 1e-3
 
 
-def _primitives(qx, qf, qm, cx, cf, cm, cfg):
+def _primitives(qx, qf, qm, cx, cf, cm, cfg, block_size=None):
     """The composition of the one-pair primitives, vmapped over candidates (the research path)."""
     def one(xb, fb, mb):
         idx, valid, d2 = gcc.match_features(qf, fb, qm, mb, mutual=cfg.mutual)
         ra, rb, cmask = gcc.select_correspondences(idx, valid, cfg.num_corr, dist2=d2, method=cfg.selection)
-        return gcc.sgv_score(jnp.asarray(qx)[ra], xb[rb], cmask, cfg.d_thr, cfg.num_iters, block_size=cfg.block_size)
+        return gcc.sgv_score(jnp.asarray(qx)[ra], xb[rb], cmask, cfg.d_thr, cfg.num_iters, block_size=block_size)
 
     return jax.jit(jax.vmap(one))(jnp.asarray(cx), jnp.asarray(cf), jnp.asarray(cm))
 
 
-@pytest.mark.parametrize("cfg", [
-    CFG,
-    dataclasses.replace(CFG, selection="best"),
-    dataclasses.replace(CFG, mutual=True),
-    dataclasses.replace(CFG, block_size=8),
+@pytest.mark.parametrize("cfg, tuning", [
+    (CFG, None),
+    (dataclasses.replace(CFG, selection="best"), None),
+    (dataclasses.replace(CFG, mutual=True), None),
+    (CFG, gcc.GCCTuning(block_size=8)),
 ], ids=["first", "best", "mutual", "blockwise"])
-def test_every_route_equals_the_primitives_composition(cfg):
+def test_every_route_equals_the_primitives_composition(cfg, tuning):
     qx, qf, qm, cx, cf, cm = _scene(np.random.default_rng(2))
     params = gcc.init_gcc(jax.random.key(3), cfg)
-    res = gcc.verify(qx, qf, qm, cx, cf, cm, params, config=cfg, with_inliers=True)
-    np.testing.assert_allclose(np.asarray(res.scores), np.asarray(_primitives(qx, qf, qm, cx, cf, cm, cfg)),
+    res = gcc.verify(qx, qf, qm, cx, cf, cm, params, config=cfg, tuning=tuning, with_inliers=True)
+    bs = None if tuning is None else tuning.block_size
+    np.testing.assert_allclose(np.asarray(res.scores), np.asarray(_primitives(qx, qf, qm, cx, cf, cm, cfg, bs)),
                                rtol=1e-4, atol=1e-6)
-    want = jax.vmap(lambda xb, fb, mb: classifier.pair_likelihood(params, qx, qf, qm, xb, fb, mb, cfg))(cx, cf, cm)
+    want = jax.vmap(lambda xb, fb, mb: classifier.pair_likelihood(params, qx, qf, qm, xb, fb, mb, cfg, tuning))(
+        cx, cf, cm)
     np.testing.assert_allclose(np.asarray(res.betas), np.asarray(want), rtol=1e-4, atol=1e-6)
     # The inlier rows are real correspondences: each kept query row is a real point matched to a real point.
     inl = res.inliers
