@@ -175,3 +175,34 @@ def test_config_validation_and_from_config():
         gcc.GCCConfig(selection="random")
     p = gcc.init_gcc(jax.random.key(0), cfg)
     assert p["dense_0"]["kernel"].shape == (64, 16) and p["dense_2"]["kernel"].shape == (8, 1)
+
+
+def test_host_tuning_keys_of_older_sections_are_accepted_and_routed():
+    # Bundles and config.json files written before GCCTuning carry these keys in their GCC section.
+    old = {"num_corr": 64, "hidden": [16], "chunk_size": 8, "block_size": 32, "memory_budget_mb": 64}
+    assert gcc.from_config(old) == gcc.GCCConfig(num_corr=64, hidden=(16,))
+    assert gcc.tuning_from_config(old) == gcc.GCCTuning(chunk_size=8, block_size=32, memory_budget_mb=64)
+    assert gcc.tuning_from_config(None) == gcc.GCCTuning()
+    # Control: a key that is neither still fails.
+    with pytest.raises(ValueError, match="unknown keys"):
+        gcc.from_config({"num_corr": 64, "chunk": 8})
+    # The tuning is not part of the config's identity (nor of the jit cache key of the math).
+    assert not any(f in ("chunk_size", "block_size", "memory_budget_mb") for f in gcc.GCCConfig.__dataclass_fields__)
+
+
+def test_bundle_written_with_tuning_keys_in_its_gcc_section_loads(tmp_path):
+    import json
+
+    from geoadapt_jax import checkpoints as ck
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+    from geoadapt_jax.models import ModelConfig, init_model
+
+    mc = ModelConfig.tiny()
+    pc, gc = PreprocessConfig.for_dataset("synthetic", num_points=mc.num_points), gcc.GCCConfig(num_corr=64)
+    path = ck.save_bundle(tmp_path / "b", mc, pc, init_model(jax.random.key(0), mc), gc, gcc.init_gcc(jax.random.key(1), gc))
+    meta_file = tmp_path / "b" / "config.json"
+    meta = json.loads(meta_file.read_text())
+    assert "chunk_size" not in meta["gcc"]  # new bundles do not save host tuning
+    meta["gcc"].update(chunk_size=None, block_size=None, memory_budget_mb=256)  # as written before GCCTuning
+    meta_file.write_text(json.dumps(meta))
+    assert ck.load_bundle(path).gcc_cfg == gc
