@@ -30,6 +30,7 @@ from geoadapt_jax.gcc import batched, classifier, core
 from geoadapt_jax.gcc.batched import (  # noqa: F401  (re-exported under documented names)
     auto_chunk_size,
     budget_chunk_size,
+    chunked,
     first_argmin_blocked,
     first_argmin_rows,
     first_rows,
@@ -38,7 +39,6 @@ from geoadapt_jax.gcc.batched import (  # noqa: F401  (re-exported under documen
     nearest_in_b,
     sort_desc_nonneg,
 )
-from geoadapt_jax.gcc.batched import chunked_batched as chunked  # noqa: F401
 from geoadapt_jax.gcc.batched import lengths as pairwise_lengths  # noqa: F401
 from geoadapt_jax.gcc.classifier import GCCConfig, GCCTuning, masked_median  # noqa: F401
 from geoadapt_jax.gcc.core import POWER_EPS, SQRT_EPS, safe_norm  # noqa: F401

@@ -29,6 +29,7 @@ from geoadapt_jax.gcc.classifier import GCCConfig, GCCTuning, blockwise, tuning_
 
 # The fused kernels, under the names `geoadapt_jax.testing` documents for tests and benchmarks.
 from geoadapt_jax.gcc._kernels import (  # noqa: F401
+    chunked,
     first_argmin_blocked,
     first_argmin_rows,
     first_rows,
@@ -40,7 +41,6 @@ from geoadapt_jax.gcc._kernels import (  # noqa: F401
     set_kernel_sizes,
     sort_desc_nonneg,
 )
-from geoadapt_jax.gcc._kernels import chunked as chunked_batched  # noqa: F401
 
 
 def pair_bytes(n_a, n_b, config: GCCConfig, tuning: GCCTuning | None = None) -> int:
