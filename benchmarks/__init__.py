@@ -7,6 +7,6 @@ tables they write into benchmarks/results/<topic>.md); `benchmarks._internals` i
 that reaches into the library's private names. `python -m benchmarks.assemble_results` joins the
 recorded tables into benchmarks/RESULTS.md.
 
-Run from the repository root: `python -m` puts it first on sys.path, ahead of an unrelated
+Run from the repository root: `python -m` puts the current folder first on the module search path, ahead of an unrelated
 top-level `benchmarks` package that some installed distributions (dash) ship.
 """

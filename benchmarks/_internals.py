@@ -12,115 +12,94 @@ from __future__ import annotations
 import contextlib
 
 
-# ------------------------------------------------------------------------------ GCC (gcc/batched.py)
+# ------------------------------------------------------------------------------ GCC
+# Public now, in geoadapt_jax.testing (the GCC's kernels and references under documented names);
+# kept here under the names the benchmarks use.
 def score_pairs_reference(*args, **kwargs):
-    """The plain chunked vmap of the one-pair GCC functions (`gcc.score_pairs` before its fast path).
-    Public replacement: testing.score_pairs_reference."""
-    from geoadapt_jax.gcc import batched
+    """The plain chunked vmap of the one-pair GCC functions (`gcc.score_pairs` before its fast path)."""
+    from geoadapt_jax import testing
 
-    return batched._score_pairs_reference(*args, **kwargs)
+    return testing.score_pairs_reference(*args, **kwargs)
 
 
 def match_rhs(feat_a):
-    """[N, C] -> [N, C+1], the right-hand side of the matching product.
-    Public replacement: testing.gcc_match_rhs."""
-    from geoadapt_jax.gcc import batched
+    """[N, C] -> [N, C+1], the right-hand side of the matching product."""
+    from geoadapt_jax import testing
 
-    return batched._match_rhs(feat_a)
+    return testing.match_rhs(feat_a)
 
 
 def match_lhs(feat_b, mask_b):
-    """[N, C], [N] -> [N, C+1], the left-hand side of the matching product (masked rows pushed away).
-    Public replacement: testing.gcc_match_lhs."""
-    from geoadapt_jax.gcc import batched
+    """[N, C], [N] -> [N, C+1], the left-hand side of the matching product (masked rows pushed away)."""
+    from geoadapt_jax import testing
 
-    return batched._match_lhs(feat_b, mask_b)
+    return testing.match_lhs(feat_b, mask_b)
 
 
 def first_argmin_rows(scores, axis=0):
-    """First-index argmin of the matching product along ``axis`` (the library's tournament).
-    Public replacement: testing.gcc_first_argmin."""
-    from geoadapt_jax.gcc import batched
+    """First-index argmin of the matching product along ``axis`` (the tournament)."""
+    from geoadapt_jax import testing
 
-    return batched._first_argmin_rows(scores, axis)
+    return testing.first_argmin_rows(scores, axis)
 
 
 def pair_lengths(xyz_t):
-    """[3, N] -> [N, N] pairwise distances, as the consistency matrix builds them.
-    Public replacement: testing.gcc_pair_lengths."""
-    from geoadapt_jax.gcc import batched
+    """[3, N] -> [N, N] pairwise distances, as the consistency matrix builds them."""
+    from geoadapt_jax import testing
 
-    return batched._lengths(xyz_t)
+    return testing.pairwise_lengths(xyz_t)
 
 
 def chunked(fn, args, step):
-    """``fn`` over leading-axis chunks of ``step`` rows of ``args``, concatenated (the matching's loop).
-    Public replacement: testing.gcc_chunked."""
-    from geoadapt_jax.gcc import batched
+    """``fn`` over leading-axis chunks of ``step`` rows of ``args``, concatenated (the matching's loop)."""
+    from geoadapt_jax import testing
 
-    return batched._chunked(fn, args, step)
+    return testing.chunked(fn, args, step)
 
 
 def match_bytes() -> int:
-    """Bytes of the matching product per step (`batched._MATCH_BYTES`).
-    Public replacement: testing.GCC_MATCH_BYTES."""
-    from geoadapt_jax.gcc import batched
+    """Bytes of the matching product per step."""
+    from geoadapt_jax import testing
 
-    return batched._MATCH_BYTES
+    return testing.kernel_sizes()[1]
 
 
 def argmin_block() -> int:
-    """Rows per block of the blocked first-index argmin (`batched._ARGMIN_BLOCK`).
-    Public replacement: testing.GCC_ARGMIN_BLOCK."""
-    from geoadapt_jax.gcc import batched
+    """Rows per block of the blocked first-index argmin."""
+    from geoadapt_jax import testing
 
-    return batched._ARGMIN_BLOCK
-
-
-def set_matching(argmin_block: int, match_bytes: int) -> tuple[int, int]:
-    """Sets the matching's argmin block and step size (read when a call is traced); returns the
-    previous pair. ``(1, 4 << 20)`` is the route before the blocked argmin (a tournament over all
-    rows in 4 MiB steps). Public replacement: a testing.gcc_matching_settings context manager."""
-    from geoadapt_jax.gcc import batched
-
-    previous = batched._ARGMIN_BLOCK, batched._MATCH_BYTES
-    batched._ARGMIN_BLOCK, batched._MATCH_BYTES = int(argmin_block), int(match_bytes)
-    return previous
+    return testing.kernel_sizes()[0]
 
 
-@contextlib.contextmanager
 def matching(argmin_block: int, match_bytes: int):
-    """`set_matching` for the block's duration."""
-    previous = set_matching(argmin_block, match_bytes)
-    try:
-        yield
-    finally:
-        set_matching(*previous)
+    """Context with the matching's argmin block and step size set (read when a call is traced);
+    ``(1, 4 << 20)`` is the route before the blocked argmin (a tournament over all rows in 4 MiB
+    steps)."""
+    from geoadapt_jax import testing
+
+    return testing.kernel_settings(argmin_block=int(argmin_block), match_bytes=int(match_bytes))
 
 
 def use_context_median(median_fn) -> None:
-    """Replaces the anchor context's masked median (`classifier._masked_median`) for the rest of
-    the process, e.g. by the full sort it was before. Public replacement: a testing hook or a
-    GCCConfig field naming the median's algorithm."""
+    """Replaces the anchor context's masked median (`gcc.classifier.masked_median`) for the rest
+    of the process, e.g. by the full sort it was before."""
     from geoadapt_jax.gcc import classifier
 
-    classifier._masked_median = median_fn
+    classifier.masked_median = median_fn
 
 
-# ------------------------------------------------------------------------------ GCC (gcc/core.py)
 def safe_norm(x):
-    """The power iteration's norm (`core._safe_norm`). Public replacement: testing.safe_norm."""
-    from geoadapt_jax.gcc import core
+    """The power iteration's norm."""
+    from geoadapt_jax import testing
 
-    return core._safe_norm(x)
+    return testing.safe_norm(x)
 
 
 def power_eps() -> float:
-    """The power iteration's normalisation epsilon (`core._POWER_EPS`).
-    Public replacement: testing.POWER_EPS."""
-    from geoadapt_jax.gcc import core
+    """The power iteration's normalisation epsilon."""
+    from geoadapt_jax import testing
 
-    return core._POWER_EPS
+    return testing.POWER_EPS
 
 
 # ------------------------------------------------------------------------------ ops
@@ -145,11 +124,10 @@ def voxel_downsample(xyz, mask, voxel_size, reduce="segment"):
 
 # ------------------------------------------------------------------------------ loop-closure index
 def verify_reference(*args, **kwargs):
-    """The index's verification before the GCC fast path: the direct vmap of the one-pair functions
-    (`index._verify_reference`). Public replacement: testing.verify_candidates_reference."""
-    from geoadapt_jax import index
+    """The index's verification before the GCC fast path: the direct vmap of the one-pair functions."""
+    from geoadapt_jax import testing
 
-    return index._verify_reference(*args, **kwargs)
+    return testing.verify_candidates_reference(*args, **kwargs)
 
 
 def index_append(idx, *arrays):

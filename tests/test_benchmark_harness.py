@@ -112,7 +112,7 @@ def test_only_internals_touches_private_names():
     assert not found, found
     # control: the check does see the private names of _internals.py
     tree = ast.parse((BENCH / "_internals.py").read_text(encoding="utf-8"))
-    assert any(isinstance(n, ast.Attribute) and n.attr == "_MATCH_BYTES" for n in ast.walk(tree))
+    assert any(isinstance(n, ast.Attribute) and n.attr == "_knn" for n in ast.walk(tree))
 
 
 def test_no_sys_path_edits_in_benchmarks():

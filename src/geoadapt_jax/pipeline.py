@@ -390,10 +390,9 @@ def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mas
 
     xyz_a, feat_a, mask_a = jnp.asarray(xyz_a), jnp.asarray(feat_a), jnp.asarray(mask_a)
     xyz_b, feat_b, mask_b = jnp.asarray(xyz_b), jnp.asarray(feat_b), jnp.asarray(mask_b)
-    idx, valid, d2 = gcc.match_features(feat_a, feat_b, mask_a, mask_b, mutual=gcc_cfg.mutual)
-    ra, rb, cm = gcc.select_correspondences(idx, valid, gcc_cfg.num_corr, dist2=d2, method=gcc_cfg.selection)
-    ca, cb = xyz_a[ra], xyz_b[rb]
-    e = gcc.leading_eigenvector(gcc.consistency_matrix(ca, cb, gcc_cfg.d_thr, cm), gcc_cfg.num_iters, cm)
+    c = gcc.pair_correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
+    # The clouds indexed by the chain's rows (its xyz_a / xyz_b hold 0 in empty slots).
+    ca, cb, e, cm = xyz_a[c.rows_a], xyz_b[c.rows_b], c.eigenvector, c.mask
     if gcc_cfg.context == "anchor":
         if others is None:
             raise ValueError("correspondence_details: GCCConfig.context='anchor' needs the anchor's other candidates")

@@ -1,0 +1,161 @@
+"""The layering rules of docs/architecture.md, checked on the source: no import cycle between the
+modules of src/, and no private name (a leading underscore) of one module used by another.
+
+Both checks run on the AST (every import, including those inside functions), with controls on
+a small made-up package that breaks each rule once.
+"""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+
+import pytest
+
+SRC = pathlib.Path(__file__).resolve().parents[1] / "src"
+
+
+def _modules(root: pathlib.Path) -> dict[str, pathlib.Path]:
+    out = {}
+    for p in sorted(root.rglob("*.py")):
+        name = ".".join(p.relative_to(root).with_suffix("").parts)
+        out[name[: -len(".__init__")] if name.endswith(".__init__") else name] = p
+    return out
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _inside(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def _private_module(module: str) -> bool:
+    return any(_private(part) for part in module.split("."))
+
+
+def _graph(root: pathlib.Path):
+    """(edges {module: {module it imports}}, private uses [(user, owner, name)]) of a source tree.
+
+    Packages (``__init__``) are not nodes of the cycle check: importing ``a.b`` runs ``a``'s
+    ``__init__`` first by Python's rules, which makes every re-export look like a cycle."""
+    mods = _modules(root)
+    packages = {m for m, p in mods.items() if p.name == "__init__.py"}
+    edges: dict[str, set[str]] = {m: set() for m in mods if m not in packages}
+    private = []
+    for m, p in mods.items():
+        tree = ast.parse(p.read_text(), str(p))
+        pkg = m if m in packages else m.rpartition(".")[0]
+        aliases = {}  # local name -> module it names
+        for n in ast.walk(tree):
+            if isinstance(n, ast.ImportFrom):
+                base = n.module or ""
+                if n.level:
+                    parts = pkg.split(".")
+                    parts = parts[: len(parts) - (n.level - 1)]
+                    base = ".".join(parts + ([base] if base else []))
+                if base not in mods:
+                    continue
+                for a in n.names:
+                    full = f"{base}.{a.name}"
+                    target = full if full in mods else base
+                    if full in mods:
+                        aliases[a.asname or a.name] = full
+                    if m in edges and target != m and target not in packages:
+                        edges[m].add(target)
+                    if _private(a.name) and target != m and not (full in mods and _inside(m, base)):
+                        private.append((m, base, a.name))  # a package's private module is its own
+                    if _private_module(base) and not _inside(m, base.rpartition(".")[0]):
+                        private.append((m, base, a.name))
+            elif isinstance(n, ast.Import):
+                for a in n.names:
+                    if a.name in mods:
+                        aliases[a.asname or a.name] = a.name
+                        if m in edges and a.name != m and a.name not in packages:
+                            edges[m].add(a.name)
+        for n in ast.walk(tree):
+            if isinstance(n, ast.Attribute) and _private(n.attr) and isinstance(n.value, ast.Name):
+                owner = aliases.get(n.value.id)
+                if owner is not None and owner != m:
+                    private.append((m, owner, n.attr))
+    return edges, private
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, on, stack, out = {}, {}, set(), [], []
+    counter = 0
+    for root in edges:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = []
+                    while True:
+                        x = stack.pop()
+                        on.discard(x)
+                        comp.append(x)
+                        if x == v:
+                            break
+                    if len(comp) > 1:
+                        out.append(sorted(comp))
+                continue
+            if w not in edges:
+                continue
+            if w not in index:
+                index[w] = low[w] = counter
+                counter += 1
+                stack.append(w)
+                on.add(w)
+                work.append((w, iter(sorted(edges[w]))))
+            elif w in on:
+                low[v] = min(low[v], index[w])
+    return out
+
+
+@pytest.fixture
+def broken_tree(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from pkg.a import f\n")
+    (pkg / "a.py").write_text("def f():\n    from pkg import b\n    return b._helper()\n")
+    (pkg / "b.py").write_text("from pkg.a import f\n\ndef _helper():\n    return f\n")
+    (pkg / "c.py").write_text("from pkg.b import _helper\n")
+    (pkg / "d.py").write_text("from pkg import c\n")
+    sub = pkg / "sub"
+    sub.mkdir()
+    (sub / "__init__.py").write_text("from pkg.sub._kern import g\n")
+    (sub / "_kern.py").write_text("def g():\n    return 1\n")
+    (sub / "user.py").write_text("from pkg.sub import _kern\nfrom pkg.sub._kern import g\n")  # allowed: its package
+    (pkg / "e.py").write_text("from pkg.sub._kern import g\n")  # not allowed: another package's private module
+    return tmp_path
+
+
+def test_controls_are_caught(broken_tree):
+    edges, private = _graph(broken_tree)
+    assert _cycles(edges) == [["pkg.a", "pkg.b"]]
+    assert sorted(private) == [("pkg.a", "pkg.b", "_helper"), ("pkg.c", "pkg.b", "_helper"),
+                               ("pkg.e", "pkg.sub._kern", "g")]
+
+
+def test_no_import_cycle_in_src():
+    edges, _ = _graph(SRC)
+    assert len(edges) > 50  # the walk found the package
+    assert _cycles(edges) == []
+
+
+def test_no_private_name_crosses_modules():
+    _, private = _graph(SRC)
+    assert private == [], "\n".join(f"{user} uses {owner}.{name}" for user, owner, name in private)
