@@ -120,10 +120,7 @@ def voxel_pad(args):
         lines.append(f"| {vs} | {name} | {t * 1e3:.1f} | {1 / t:.1f} | {ratio:.2f}x | {'' if nvox is None else nvox} | "
               f"{'' if first is None else f'{first:.2f}'} |")
     lines.append(f"\npeak RSS of the process: {harness.maxrss_mib():.0f} MB")
-    text = "\n".join(lines)
-    print(text)
-    if args.write:
-        harness.write_table("voxel_pad", "voxel_pad", text, args.cmd)
+    harness.emit(args, "voxel_pad", "voxel_pad", lines)
     return rows
 
 
@@ -269,16 +266,9 @@ def synthetic(a):
 
 
 # ------------------------------------------------------------------------------------------ command line
-SMOKE = {
-    "voxel-pad": dict(repeats=1, capacity=4096, voxels="0.5"),
-    "loading": dict(epochs=1, num_points=1024, voxel=0.5, step_ms=0.0),
-    "synthetic": dict(no_demo=True, scans=1, roles="target"),
-}
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.data", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="measurement", required=True)
+    sub = harness.measurements(ap)
     p = sub.add_parser("voxel-pad", help="voxelise-and-pad: jitted ops against open3d + numpy")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--capacity", type=int, default=32768)
@@ -299,18 +289,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scans", type=int, default=3, help="scans per world of the culling baseline")
     p.add_argument("--roles", default="", help="DEMO roles of the culling baseline (default: all)")
     p.set_defaults(run=synthetic)
-    for p in sub.choices.values():
-        harness.add_write_flag(p)
-        p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
     return ap
 
 
+# The smallest sizes of each measurement (--smoke: checks that it runs, measures nothing).
+SMOKE = {
+    "voxel-pad": dict(repeats=1, capacity=4096, voxels="0.5"),
+    "loading": dict(epochs=1, num_points=1024, voxel=0.5, step_ms=0.0),
+    "synthetic": dict(no_demo=True, scans=1, roles="target"),
+}
+
+
 def main(argv=None):
-    args = parser().parse_args(argv)
-    args.cmd = harness.command(MODULE, argv)
-    if args.smoke:
-        vars(args).update(SMOKE[args.measurement])
-    return args.run(args)
+    return harness.run_measurement(parser(), MODULE, SMOKE, argv)
 
 
 if __name__ == "__main__":

@@ -563,10 +563,7 @@ def candidate_sets(args):
         lines.append(f"| {name} | {best[name]:.3f} | {pairs / best[name]:.0f} |")
     lines.append(f"shared / repeated: {best['repeated anchor'] / best['shared anchor']:.2f}x; "
                  f"max abs beta difference {np.abs(outs['shared anchor'] - outs['repeated anchor']).max():.1e}")
-    text = "\n".join(lines)
-    print(text)
-    if args.write:
-        harness.write_table("pseudo_labels", "candidate_sets", text, args.cmd)
+    harness.emit(args, "pseudo_labels", "candidate_sets", lines)
     return best
 
 
@@ -617,18 +614,9 @@ def host_devices(args):
 
 
 # ------------------------------------------------------------------------------------------ command line
-SMOKE = {
-    "throughput": dict(sizes="64", iters="3", pairs=8, torch_max_n=0),
-    "floor": dict(sizes="64", iters="3", rounds=1),
-    "per-query": dict(rounds=1, points=64, iters=3),
-    "candidate-sets": dict(anchors=2, k=4, points=128, num_corr=32, repeats=1),
-    "host-devices": dict(sizes="64", devices="1,2", pairs=4, iters=3),
-}
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.gcc", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="measurement", required=True)
+    sub = harness.measurements(ap)
     p = sub.add_parser("throughput", help="score_pairs and the per-query call against baselines")
     p.add_argument("--sizes", default="128,256,512,1024,4096")
     p.add_argument("--iters", default="5,10")
@@ -659,18 +647,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", type=int, default=50)
     p.add_argument("--iters", type=int, default=10)
     p.set_defaults(run=host_devices)
-    for name, p in sub.choices.items():
-        harness.add_write_flag(p)
-        p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
     return ap
 
 
+# The smallest sizes of each measurement (--smoke: checks that it runs, measures nothing).
+SMOKE = {
+    "throughput": dict(sizes="64", iters="3", pairs=8, torch_max_n=0),
+    "floor": dict(sizes="64", iters="3", rounds=1),
+    "per-query": dict(rounds=1, points=64, iters=3),
+    "candidate-sets": dict(anchors=2, k=4, points=128, num_corr=32, repeats=1),
+    "host-devices": dict(sizes="64", devices="1,2", pairs=4, iters=3),
+}
+
+
 def main(argv=None):
-    args = parser().parse_args(argv)
-    args.cmd = harness.command(MODULE, argv)
-    if args.smoke:
-        vars(args).update(SMOKE[args.measurement])
-    return args.run(args)
+    return harness.run_measurement(parser(), MODULE, SMOKE, argv)
 
 
 if __name__ == "__main__":

@@ -248,6 +248,45 @@ def add_write_flag(parser) -> None:
                         help="write the table (and this command) into benchmarks/results/<topic>.md")
 
 
+def emit(args, topic: str, name: str, lines) -> str:
+    """Prints a measurement's table (``lines`` joined) and, with ``--write``, records it with the
+    command that reproduced it (:func:`write_table`); returns the text."""
+    text = "\n".join(lines)
+    print(text)
+    if args.write:
+        write_table(topic, name, text, args.cmd)
+    return text
+
+
+def measurements(parser):
+    """The sub-commands of a topic's parser (one per measurement); each one added takes
+    ``--write`` and ``--smoke``."""
+    sub = parser.add_subparsers(dest="measurement", required=True)
+    add = sub.add_parser
+
+    def add_measurement(name, **kwargs):
+        p = add(name, **kwargs)
+        add_write_flag(p)
+        p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
+        return p
+
+    sub.add_parser = add_measurement
+    return sub
+
+
+def run_measurement(parser, module: str, smoke: dict, argv=None, adjust=None):
+    """Parses ``argv`` with a topic's parser and runs the chosen measurement (``args.run(args)``):
+    ``args.cmd`` is the command that reproduces it, ``--smoke`` lays ``smoke[measurement]`` over
+    the arguments, ``adjust(args)`` may change them last."""
+    args = parser.parse_args(argv)
+    args.cmd = command(module, argv)
+    if args.smoke:
+        vars(args).update(smoke[args.measurement])
+    if adjust is not None:
+        adjust(args)
+    return args.run(args)
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         raise SystemExit("usage: python -m benchmarks.harness MODULE:FUNCTION JSON_KWARGS")

@@ -150,23 +150,17 @@ SMOKE = {"latency": dict(sizes=[8], queries=1, top_k=4)}
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.index", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="measurement", required=True)
+    sub = harness.measurements(ap)
     p = sub.add_parser("latency", help="add, query and decide per scan, before and after the guards")
     p.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
     p.add_argument("--queries", type=int, default=10)
     p.add_argument("--top-k", type=int, default=20)
     p.set_defaults(run=latency)
-    harness.add_write_flag(p)
-    p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
     return ap
 
 
 def main(argv=None):
-    args = parser().parse_args(argv)
-    args.cmd = harness.command("benchmarks.index", argv)
-    if args.smoke:
-        vars(args).update(SMOKE[args.measurement])
-    return args.run(args)
+    return harness.run_measurement(parser(), "benchmarks.index", SMOKE, argv)
 
 
 if __name__ == "__main__":

@@ -575,24 +575,13 @@ def distributed(args):
         lines.append(f"| {name} | {r['seconds']:.2f} | {r['clouds_per_s']:.2f} | {r['pairs_per_s']:.0f} | "
                      f"{r['clouds_per_s'] / base:.2f} | {r['peak_rss_mb']:.0f} | {r['rss_growth_mb']:.0f} |")
     lines.append(f"betas equal (allclose 1e-6): {same}; max |diff| = {max_diff:.2e}")
-    text = "\n".join(lines)
-    print(text)
-    if args.write:
-        harness.write_table("distributed", "distributed", text, args.cmd)
+    harness.emit(args, "distributed", "distributed", lines)
     return rows
 
 # ------------------------------------------------------------------------------------------ command line
-SMOKE = {
-    "scale": dict(clouds="60,120", k=5, models="demo", baseline=60, per_query=0),
-    "options": dict(time_anchors=8, repeats=1),
-    "throughput": dict(clouds="200", gcc_clouds="6", points=256),
-    "distributed": dict(clouds=56, points=64),
-}
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.pseudo_labels", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="measurement", required=True)
+    sub = harness.measurements(ap)
     p = sub.add_parser("scale", help="wall time per part, pairs/s, peak RSS and growth with S")
     p.add_argument("--clouds", default="5000,10000,20000,40000", help="comma-separated S")
     p.add_argument("--k", type=int, default=50)
@@ -619,20 +608,25 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--feat", type=int, default=16, help="C local feature channels")
     p.add_argument("--pair-chunk", type=int, default=256)
     p.set_defaults(run=distributed)
-    for p in sub.choices.values():
-        harness.add_write_flag(p)
-        p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
     return ap
 
 
-def main(argv=None):
-    args = parser().parse_args(argv)
-    args.cmd = harness.command(MODULE, argv)
-    if args.smoke:
-        vars(args).update(SMOKE[args.measurement])
+def _quick(args):
     if getattr(args, "quick", False):
         args.clouds = "1000,4000"
-    return args.run(args)
+
+
+# The smallest sizes of each measurement (--smoke: checks that it runs, measures nothing).
+SMOKE = {
+    "scale": dict(clouds="60,120", k=5, models="demo", baseline=60, per_query=0),
+    "options": dict(time_anchors=8, repeats=1),
+    "throughput": dict(clouds="200", gcc_clouds="6", points=256),
+    "distributed": dict(clouds=56, points=64),
+}
+
+
+def main(argv=None):
+    return harness.run_measurement(parser(), MODULE, SMOKE, argv, adjust=_quick)
 
 
 if __name__ == "__main__":

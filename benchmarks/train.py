@@ -219,15 +219,9 @@ def profile_cmd(args):
 
 
 # ------------------------------------------------------------------------------------------ command line
-SMOKE = {
-    "throughput": dict(points=[256], tuples=2, steps=1, no_reference=True),
-    "profile": dict(points=256, tuples=2, rounds=1, models="demo"),
-}
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="measurement", required=True)
+    sub = harness.measurements(ap)
     p = sub.add_parser("throughput", help="train-step and forward clouds/s per cloud size")
     p.add_argument("--points", type=int, nargs="+", default=[1024, 4096, 8192])
     p.add_argument("--tuples", type=int, default=8, help="T; the batch holds 3T clouds")
@@ -240,18 +234,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--models", default="demo,real")
     p.set_defaults(run=profile_cmd)
-    for p in sub.choices.values():
-        harness.add_write_flag(p)
-        p.add_argument("--smoke", action="store_true", help="the smallest sizes (checks that it runs; measures nothing)")
     return ap
 
 
+# The smallest sizes of each measurement (--smoke: checks that it runs, measures nothing).
+SMOKE = {
+    "throughput": dict(points=[256], tuples=2, steps=1, no_reference=True),
+    "profile": dict(points=256, tuples=2, rounds=1, models="demo"),
+}
+
+
 def main(argv=None):
-    args = parser().parse_args(argv)
-    args.cmd = harness.command(MODULE, argv)
-    if args.smoke:
-        vars(args).update(SMOKE[args.measurement])
-    return args.run(args)
+    return harness.run_measurement(parser(), MODULE, SMOKE, argv)
 
 
 if __name__ == "__main__":

@@ -127,9 +127,9 @@ def open_for_write(path, mode: str = "wb", *, durable: bool = True, encoding: st
         tmp = None
         if durable:
             _fsync_dir(path.parent)
+    except WriteError:
+        raise
     except OSError as e:
-        if isinstance(e, WriteError):
-            raise
         raise WriteError(path, e) from e
     finally:
         if tmp is not None:
@@ -161,9 +161,9 @@ def open_dir_for_write(path) -> Iterator[pathlib.Path]:
         os.replace(tmp, path)
         tmp = None
         _fsync_dir(path.parent)
+    except WriteError:
+        raise
     except OSError as e:
-        if isinstance(e, WriteError):
-            raise
         raise WriteError(path, e) from e
     finally:
         if tmp is not None:

@@ -79,6 +79,18 @@ def _refuse_unfinished(root: Path, dataset: str) -> None:
             f"(or geoadapt_jax.data.synthetic.generate_dataset) again with the same settings to finish it.")
 
 
+def _by_stamp(scans, dtype, error):
+    """(scans sorted by the timestamp their names hold, the timestamps [S] of ``dtype``); a name
+    that is no number raises ``error()`` (a DatasetNotFoundError naming the folder)."""
+    try:
+        parse = float if np.issubdtype(dtype, np.floating) else int
+        stamps = np.array([parse(p.stem) for p in scans], dtype)
+    except ValueError:
+        raise error() from None
+    order = np.argsort(stamps)
+    return [scans[i] for i in order], stamps[order]
+
+
 def _files(d: Path, suffix: str) -> list[Path]:
     return [p for p in d.iterdir() if p.is_file() and p.suffix.lower() == suffix] if d.is_dir() else []
 
@@ -419,12 +431,9 @@ def load_nclt(
         gt = next((c for c in cands if c.is_file()), None)
         if gt is None:
             raise _missing("NCLT", cands[0], f"no ground truth for {date}", NCLT_LAYOUT, NCLT_SOURCE)
-        try:
-            stamps = np.array([int(p.stem) for p in scans], np.int64)
-        except ValueError:
-            raise _missing("NCLT", scan_dir, "scan names must be integer microsecond utimes", NCLT_LAYOUT, NCLT_SOURCE) from None
-        order = np.argsort(stamps)
-        plan.append((date, [scans[i] for i in order], stamps[order], gt))
+        scans, stamps = _by_stamp(scans, np.int64, lambda: _missing(
+            "NCLT", scan_dir, "scan names must be integer microsecond utimes", NCLT_LAYOUT, NCLT_SOURCE))
+        plan.append((date, scans, stamps, gt))
 
     io = _io()
     paths, ts, seq, poses, dropped = [], [], [], [], 0
@@ -598,12 +607,9 @@ def load_wild_places(
         scans = _files(cdir, suffix)
         if not scans:
             raise _missing("Wild-Places", cdir, f"no {suffix} clouds in run {run}", WILD_PLACES_LAYOUT, WILD_PLACES_SOURCE)
-        try:
-            stamps = np.array([float(p.stem) for p in scans], np.float64)
-        except ValueError:
-            raise _missing("Wild-Places", cdir, "cloud names must be timestamps", WILD_PLACES_LAYOUT, WILD_PLACES_SOURCE) from None
-        order = np.argsort(stamps)
-        plan.append((run, [scans[i] for i in order], stamps[order], pose_file))
+        scans, stamps = _by_stamp(scans, np.float64, lambda: _missing(
+            "Wild-Places", cdir, "cloud names must be timestamps", WILD_PLACES_LAYOUT, WILD_PLACES_SOURCE))
+        plan.append((run, scans, stamps, pose_file))
     if test_regions is None and (base / "test_regions.json").is_file():
         test_regions = json.loads((base / "test_regions.json").read_text())
     if test_regions is None:

@@ -216,8 +216,9 @@ def augment_config_of(config):
 
 
 @dataclasses.dataclass(frozen=True)
-class PretrainSection:
-    """The "pretrain" section (source pre-training; see train.pretrain for the fields)."""
+class TripletSchedule:
+    """The fields the "pretrain" and "adapt" sections share, in their order: the schedule, the
+    batch and the triplet margin."""
 
     epochs: int
     lr: float
@@ -227,6 +228,12 @@ class PretrainSection:
     tuples_per_batch: int
     steps_per_epoch: Optional[int]
     margin: float
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainSection(TripletSchedule):
+    """The "pretrain" section (source pre-training; see train.pretrain for the fields)."""
+
     m_p: float
     m_n: float
     lambda_n: float
@@ -286,17 +293,9 @@ class PseudoSection:
 
 
 @dataclasses.dataclass(frozen=True)
-class AdaptSection:
+class AdaptSection(TripletSchedule):
     """The "adapt" section (target re-training; see train.adapt for the fields)."""
 
-    epochs: int
-    lr: float
-    decay_epochs: tuple
-    decay_factor: float
-    weight_decay: float
-    tuples_per_batch: int
-    steps_per_epoch: Optional[int]
-    margin: float
     seed: int
     keep_checkpoints: int
     log_every: int
@@ -359,13 +358,18 @@ def _preprocess_of(config, domain, model_cfg=None):
     return pc if model_cfg is None else check_preprocess(pc, model_cfg)
 
 
+def _model_stage_config(cls, name: str, config, domain: str):
+    """A stage config of the model-training kind (section, model, preprocess, augment)."""
+    if isinstance(config, cls):
+        return config
+    model_cfg = model_config_of(config)
+    return cls(typed_section(config, name), model_cfg, _preprocess_of(config, domain, model_cfg),
+               augment_config_of(config))
+
+
 def pretrain_stage_config(config, domain: str = "source") -> PretrainStageConfig:
     """The pre-training stage's config from an experiment config (or a view of one)."""
-    if isinstance(config, PretrainStageConfig):
-        return config
-    sec = typed_section(config, "pretrain")
-    model_cfg = model_config_of(config)
-    return PretrainStageConfig(sec, model_cfg, _preprocess_of(config, domain, model_cfg), augment_config_of(config))
+    return _model_stage_config(PretrainStageConfig, "pretrain", config, domain)
 
 
 def gcc_model_config_of(config):
@@ -388,11 +392,7 @@ def gcc_stage_config(config, domain: str = "source") -> GCCStageConfig:
 
 def adapt_stage_config(config, domain: str = "target") -> AdaptStageConfig:
     """The re-training stage's config from an experiment config (or a view of one)."""
-    if isinstance(config, AdaptStageConfig):
-        return config
-    sec = typed_section(config, "adapt")
-    model_cfg = model_config_of(config)
-    return AdaptStageConfig(sec, model_cfg, _preprocess_of(config, domain, model_cfg), augment_config_of(config))
+    return _model_stage_config(AdaptStageConfig, "adapt", config, domain)
 
 
 def stage_configs(config) -> dict:
