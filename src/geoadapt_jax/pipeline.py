@@ -29,8 +29,8 @@ from geoadapt_jax.eval.analysis import eval_protocol as _protocol_of
 from geoadapt_jax.eval.analysis import pseudo_label_distances, top1_pr
 from geoadapt_jax.workdir import Run, jax_to_numpy, load_params, read_json, save_params, tree_digest, write_json
 
-__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "model_configs", "open_dataset",
-           "plan_stages", "resolved_sections", "run_experiment", "save_params", "stage_config"]
+__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "model_configs",
+           "open_dataset", "plan_stages", "resolved_sections", "run_experiment", "save_params", "stage_config"]
 
 log = logging.getLogger("geoadapt_jax.pipeline")
 
@@ -236,6 +236,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     from geoadapt_jax import io, report
     from geoadapt_jax import pseudo_labels as pl
     from geoadapt_jax.embedding import embed_clouds
+    from geoadapt_jax.gcc.inspection import example_pairs
     from geoadapt_jax.train.config import resolve
 
     faults.point("stage-start:evaluate")
@@ -346,7 +347,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
             methods[name]["F1max"] = float(ev.f1_max(c)[0])
     extras["pr_curves"] = {name: curves[name] for name in methods if name in curves}
     if "source_only" in emb:
-        extras["pairs"] = _example_pairs(emb["source_only"], proto, gcc_params, gcc_cfg,
+        extras["pairs"] = example_pairs(emb["source_only"], proto, gcc_params, gcc_cfg,
                                          k=int(resolve(config, "pseudo")["k"]))
     ablation_path = run.workdir / "ablation.json"
     if ablation_path.is_file():
@@ -374,72 +375,6 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]], config={"eval": e},
              protocol=proto.kind, nonfinite_points=nonfinite)
     return results, paths
-
-
-def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg, others=None) -> dict:
-    """The GCC's intermediate results for one pair: matched points, inlier probabilities, beta.
-
-    others: with GCCConfig.context="anchor", (xyz [K, N, 3], feat [K, N, C], mask [K, N]) of a's
-    other candidates, the context beta is computed in (required then).
-
-    Returns numpy {"corr_a": [K, 3], "corr_b": [K, 3], "eigenvector": [K], "valid": [K], "beta": ()}.
-    """
-    import jax.numpy as jnp
-
-    from geoadapt_jax import gcc
-
-    xyz_a, feat_a, mask_a = jnp.asarray(xyz_a), jnp.asarray(feat_a), jnp.asarray(mask_a)
-    xyz_b, feat_b, mask_b = jnp.asarray(xyz_b), jnp.asarray(feat_b), jnp.asarray(mask_b)
-    c = gcc.pair_correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
-    # The clouds indexed by the chain's rows (its xyz_a / xyz_b hold 0 in empty slots).
-    ca, cb, e, cm = xyz_a[c.rows_a], xyz_b[c.rows_b], c.eigenvector, c.mask
-    if gcc_cfg.context == "anchor":
-        if others is None:
-            raise ValueError("correspondence_details: GCCConfig.context='anchor' needs the anchor's other candidates")
-        cands = {"xyz": jnp.concatenate([xyz_b[None], jnp.asarray(others[0])]),
-                 "feat": jnp.concatenate([feat_b[None], jnp.asarray(others[1])]),
-                 "mask": jnp.concatenate([mask_b[None], jnp.asarray(others[2])])}
-        anchor = {"xyz": xyz_a[None], "feat": feat_a[None], "mask": mask_a[None]}
-        beta = gcc.score_candidate_sets(gcc_params, anchor, {k: v[None] for k, v in cands.items()}, gcc_cfg)[0, 0]
-    else:
-        beta = gcc.pair_likelihood(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
-    e = e / jnp.maximum(jnp.max(e), 1e-12)
-    return {"corr_a": np.asarray(ca), "corr_b": np.asarray(cb), "eigenvector": np.asarray(e),
-            "valid": np.asarray(cm), "beta": float(beta)}
-
-
-def _example_pairs(emb, proto: EvalProtocol, gcc_params, gcc_cfg, k: int = 50) -> dict:
-    """One positive and one negative target pair (across runs, or far apart in time for one run)
-    with their correspondences and inlier probabilities, for the report's GCC figure (k: context
-    size for context="anchor")."""
-    pos = proto.positions
-    rng = np.random.default_rng(0)
-    probe = rng.choice(len(pos), size=min(len(pos), 400), replace=False)
-    d = np.linalg.norm(pos[probe, None, :2] - pos[None, :, :2], axis=-1)
-    apart = proto.separated(probe[:, None], np.arange(len(pos))[None, :])
-    out = {}
-    for title, ok in (("positive pair", (d <= 1.5) & apart), ("negative pair", (d >= 50.0) & apart)):
-        cand = np.argwhere(ok)
-        if not len(cand):
-            continue
-        i, b = cand[len(cand) // 2]
-        a = probe[i]
-        others = None
-        if gcc_cfg.context == "anchor":
-            # The pair's context: the anchor's nearest clouds by descriptor, as in pseudo-labelling.
-            d_glob = np.linalg.norm(emb["global"] - emb["global"][a], axis=1)
-            d_glob[[a, b]] = np.inf
-            near = np.argsort(d_glob, kind="stable")[: max(min(k, len(d_glob) - 2) - 1, 0)]
-            others = (emb["xyz"][near], emb["local"][near], emb["mask"][near])
-        info = correspondence_details(gcc_params, emb["xyz"][a], emb["local"][a], emb["mask"][a],
-                                      emb["xyz"][b], emb["local"][b], emb["mask"][b], gcc_cfg, others)
-        dist = float(np.linalg.norm(pos[a, :2] - pos[b, :2]))
-        out[f"{title} ({dist:.1f} m apart, beta {info['beta']:.2f})"] = {
-            "xyz_a": emb["xyz"][a][emb["mask"][a]], "xyz_b": emb["xyz"][b][emb["mask"][b]],
-            "corr_a": info["corr_a"][info["valid"]], "corr_b": info["corr_b"][info["valid"]],
-            "inlier": info["eigenvector"][info["valid"]],
-        }
-    return out
 
 
 # ------------------------------------------------------------------------------------ driver
