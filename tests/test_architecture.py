@@ -159,3 +159,71 @@ def test_no_import_cycle_in_src():
 def test_no_private_name_crosses_modules():
     _, private = _graph(SRC)
     assert private == [], "\n".join(f"{user} uses {owner}.{name}" for user, owner, name in private)
+
+
+DOC = SRC.parent / "docs" / "architecture.md"
+
+
+def _layer_table(text: str) -> dict[str, tuple[int, set[str]]]:
+    """{module: (layer, may import)} from the Modules table of docs/architecture.md."""
+    rows = {}
+    body = text.split("<!-- layers:", 1)[1]
+    for line in body.splitlines()[3:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        allowed = set() if cells[3] == "-" else {c.strip().strip("`") for c in cells[3].split(",")}
+        rows[cells[1].strip("`")] = (int(cells[0]), allowed)
+    return rows
+
+
+def _package_imports(root: pathlib.Path, package: str) -> dict[str, set[str]]:
+    """{top-level module of the package: top-level modules of it that it imports} (every import,
+    inside functions too; the package's own ``__init__`` is not a module here)."""
+    out: dict[str, set[str]] = {}
+    base = root / package
+    for p in sorted(base.rglob("*.py")):
+        rel = p.relative_to(base).parts
+        if rel == ("__init__.py",):
+            continue
+        me = rel[0][:-3] if rel[0].endswith(".py") else rel[0]
+        deps = out.setdefault(me, set())
+        for n in ast.walk(ast.parse(p.read_text(), str(p))):
+            names = []
+            if isinstance(n, ast.ImportFrom) and n.module and n.module.split(".")[0] == package:
+                parts = n.module.split(".")
+                names = [parts[1]] if len(parts) > 1 else [a.name for a in n.names]
+            elif isinstance(n, ast.Import):
+                names = [a.name.split(".")[1] for a in n.names if a.name.startswith(package + ".")]
+            deps.update(t for t in names if t != me)
+    return out
+
+
+def _layer_violations(imports: dict[str, set[str]], table: dict[str, tuple[int, set[str]]]) -> list[str]:
+    bad = [f"{m} is not in the table" for m in sorted(set(imports) - set(table))]
+    for m, deps in sorted(imports.items()):
+        if m not in table:
+            continue
+        layer, allowed = table[m]
+        bad += [f"{m} imports {d}, not in its 'may import'" for d in sorted(deps - allowed)]
+        bad += [f"{m} (layer {layer}) may import {d} of layer {table[d][0]}"
+                for d in sorted(allowed) if d in table and table[d][0] > layer]
+    return bad
+
+
+def test_layer_check_catches_a_violation(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "low.py").write_text("def f():\n    from pkg import high\n")  # upward import
+    (pkg / "high.py").write_text("from pkg.low import f\n")
+    table = {"low": (1, set()), "high": (2, {"low"})}
+    assert _layer_violations(_package_imports(tmp_path, "pkg"), table) == ["low imports high, not in its 'may import'"]
+    assert _layer_violations({"high": {"low"}}, {"high": (1, {"low"}), "low": (2, set())}) == [
+        "high (layer 1) may import low of layer 2"]
+
+
+def test_every_import_follows_the_documented_layers():
+    table = _layer_table(DOC.read_text())
+    assert len(table) > 20
+    assert _layer_violations(_package_imports(SRC, "geoadapt_jax"), table) == []

@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 _SUBMODULES = (
     "io", "ops", "data", "models", "losses", "gcc", "train", "pseudo_labels", "eval", "distributed",
     "report", "pipeline", "embedding", "checkpoints", "registration", "index", "cli", "atomic", "locking", "faults",
-    "host",
+    "host", "workdir", "closure_eval", "testing",
 )
 _API = {
     "read_kitti_bin": "io", "read_mulran_bin": "io", "read_nclt_bin": "io", "read_pcd": "io",
