@@ -24,9 +24,9 @@ import numpy as np
 
 from geoadapt_jax import faults
 from geoadapt_jax.data.registry import holdout_split, open_dataset
-from geoadapt_jax.eval.analysis import EvalProtocol, evaluate_method, finite_distance, pair_distances
+from geoadapt_jax.eval.analysis import EvalProtocol, evaluate_method, pair_distances
 from geoadapt_jax.eval.analysis import eval_protocol as _protocol_of
-from geoadapt_jax.eval.analysis import pseudo_label_distances, top1_pr
+from geoadapt_jax.eval.analysis import pseudo_label_distances, scancontext_rank_fns, sgv_description, sgv_rank_fns, top1_pr
 from geoadapt_jax.workdir import Run, jax_to_numpy, load_params, read_json, save_params, tree_digest, write_json
 
 __all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "model_configs",
@@ -281,44 +281,16 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         # correspondence count.
         sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e["sgv_num_iters"]),
                    num_corr=int(gcc_cfg.num_corr), normalize=e["sgv_normalize"])
-        sgv_note = (f" SGV: {sgv['num_iters']} power iterations, d_thr {sgv['d_thr']:g} m, the first "
-                    f"{sgv['num_corr']} points of the query matched to their nearest neighbours in the candidate's "
-                    f"local features, " + ("each feature channel L2-normalised over its cloud's points first "
-                                           "(SpectralGV)." if e["sgv_normalize"] == "channels" else
-                                           "features as given (no normalisation)."))
+        sgv_note = " " + sgv_description(sgv)
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
-            desc = emb[name]["global"]
-
-            def inter_rank(q_rows, db_rows, depth, desc=desc, seen=top1.setdefault(f"{name}_sgv", [])):
-                idx, _ = ev.topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k_sgv))
-                rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
-                                   src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
-                seen.append((q_rows, db_rows, rr.rankings[:, 0], -rr.scores[:, 0].astype(np.float64)))
-                return rr.rankings[:, :depth]
-
-            def intra_rank(q_rows, db_valid, depth, desc=desc):
-                idx, _ = ev.topk_neighbours(desc[q_rows], desc, max(depth, k_sgv), db_valid=db_valid)
-                rr = ev.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
-                                   src["xyz"], src["local"], src["mask"], **sgv)
-                return rr.rankings[:, :depth], finite_distance(-rr.scores[:, 0])
-
-            record(f"{name}_sgv", evaluate_method(proto, desc, inter_rank=inter_rank, intra_rank=intra_rank))
+            inter_rank, intra_rank = sgv_rank_fns(emb[name]["global"], src, sgv, top1.setdefault(f"{name}_sgv", []))
+            record(f"{name}_sgv", evaluate_method(proto, emb[name]["global"], inter_rank=inter_rank,
+                                                  intra_rank=intra_rank))
 
     if e["scancontext"]:
-        sc = ev.scancontext
-        sc_cfg = sc.ScanContextConfig(max_range=float(e["scancontext_max_range"]))
-        scs = sc.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
-
-        def sc_inter(q_rows, db_rows, depth, seen=top1.setdefault("scancontext", [])):
-            m = sc.retrieve(scs[q_rows], scs[db_rows], sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates))
-            seen.append((q_rows, db_rows, np.asarray(m.idx)[:, 0], np.asarray(m.dist, np.float64)[:, 0]))
-            return np.asarray(m.idx)[:, :depth]
-
-        def sc_intra(q_rows, db_valid, depth):
-            m = sc.retrieve(scs[q_rows], scs, sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates),
-                            db_valid=db_valid)
-            return np.asarray(m.idx)[:, :depth], finite_distance(np.asarray(m.dist)[:, 0])
-
+        sc_cfg = ev.scancontext.ScanContextConfig(max_range=float(e["scancontext_max_range"]))
+        scs = ev.scancontext.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
+        sc_inter, sc_intra = scancontext_rank_fns(scs, sc_cfg, top1.setdefault("scancontext", []))
         record("scancontext", evaluate_method(proto, scs.reshape(len(scs), -1), inter_rank=sc_inter, intra_rank=sc_intra))
 
     # Pseudo-label quality against ground truth: a diagnostic, reported only.

@@ -18,7 +18,7 @@ from geoadapt_jax.eval.protocols import run_pairs
 from geoadapt_jax.eval.recall import topk_neighbours
 
 __all__ = ["EvalProtocol", "eval_protocol", "evaluate_method", "finite_distance", "pair_distances",
-           "pseudo_label_distances", "top1_pr"]
+           "pseudo_label_distances", "scancontext_rank_fns", "sgv_description", "sgv_rank_fns", "top1_pr"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,3 +219,64 @@ def pseudo_label_distances(labels, positions):
     keep = ~np.asarray(labels.excluded, bool)
     d = np.linalg.norm(p[np.asarray(labels.anchors)][:, None, :] - p[np.asarray(labels.candidates)], axis=-1)
     return d[np.asarray(labels.positive, bool) & keep[:, None]], d[np.asarray(labels.negative, bool) & keep[:, None]]
+
+
+def sgv_description(sgv: dict) -> str:
+    """One sentence of the report's protocol note on SGV re-ranking (``sgv``: the keyword
+    arguments of ``rerank.sgv_rerank``)."""
+    return (f"SGV: {sgv['num_iters']} power iterations, d_thr {sgv['d_thr']:g} m, the first {sgv['num_corr']} points "
+            f"of the query matched to their nearest neighbours in the candidate's local features, "
+            + ("each feature channel L2-normalised over its cloud's points first (SpectralGV)."
+               if sgv["normalize"] == "channels" else "features as given (no normalisation)."))
+
+
+def sgv_rank_fns(desc, src: dict, sgv: dict, seen: list):
+    """(inter_rank, intra_rank) of SGV re-ranking for :func:`evaluate_method`.
+
+    Args:
+      desc: [R, D] global descriptors of the protocol's rows (the first retrieval).
+      src: {"xyz" [R, N, 3], "local" [R, N, C], "mask" [R, N]} of the rows (local features of the
+        source model's decoder, which adaptation leaves untouched).
+      sgv: keyword arguments of ``rerank.sgv_rerank`` (``k`` re-ranked, ``d_thr``, ...).
+      seen: receives the top-1 (q_rows, db_rows, idx, -score) of every inter-sequence run pair,
+        for :func:`top1_pr`.
+    """
+    from geoadapt_jax.eval.rerank import sgv_rerank
+
+    k = int(sgv["k"])
+
+    def inter_rank(q_rows, db_rows, depth):
+        idx, _ = topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k))
+        rr = sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+                        src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
+        seen.append((q_rows, db_rows, rr.rankings[:, 0], -rr.scores[:, 0].astype(np.float64)))
+        return rr.rankings[:, :depth]
+
+    def intra_rank(q_rows, db_valid, depth):
+        idx, _ = topk_neighbours(desc[q_rows], desc, max(depth, k), db_valid=db_valid)
+        rr = sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+                        src["xyz"], src["local"], src["mask"], **sgv)
+        return rr.rankings[:, :depth], finite_distance(-rr.scores[:, 0])
+
+    return inter_rank, intra_rank
+
+
+def scancontext_rank_fns(scs, sc_cfg, seen: list):
+    """(inter_rank, intra_rank) of ScanContext retrieval for :func:`evaluate_method`.
+
+    scs: [R, rings, sectors] ScanContext descriptors of the protocol's rows
+    (``scancontext.describe_many``); sc_cfg: its ``ScanContextConfig``; seen: receives the top-1
+    of every inter-sequence run pair, for :func:`top1_pr`.
+    """
+    from geoadapt_jax.eval import scancontext as sc
+
+    def inter_rank(q_rows, db_rows, depth):
+        m = sc.retrieve(scs[q_rows], scs[db_rows], sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates))
+        seen.append((q_rows, db_rows, np.asarray(m.idx)[:, 0], np.asarray(m.dist, np.float64)[:, 0]))
+        return np.asarray(m.idx)[:, :depth]
+
+    def intra_rank(q_rows, db_valid, depth):
+        m = sc.retrieve(scs[q_rows], scs, sc_cfg, num_candidates=max(depth, sc_cfg.num_candidates), db_valid=db_valid)
+        return np.asarray(m.idx)[:, :depth], finite_distance(np.asarray(m.dist)[:, 0])
+
+    return inter_rank, intra_rank
