@@ -45,13 +45,13 @@ def test_smoke_report_tables_and_plots(smoke_run):
 def reevaluated(smoke_run, tmp_path_factory):
     """The smoke run's evaluate stage run again on a copy of its workdir, with spies on the SGV
     re-ranking's options and on what the report is given."""
-    import geoadapt_jax.eval as ev
+    from geoadapt_jax.eval import rerank
 
     c, work, _ = smoke_run
     copy = tmp_path_factory.mktemp("report") / "work"
     shutil.copytree(work, copy, ignore=shutil.ignore_patterns(".lock"))
     seen = {"sgv": [], "report": []}
-    real_rerank, real_write = ev.sgv_rerank, report.write_report
+    real_rerank, real_write = rerank.sgv_rerank, report.write_report
 
     def rerank_spy(*args, **kwargs):
         seen["sgv"].append(kwargs)
@@ -62,7 +62,7 @@ def reevaluated(smoke_run, tmp_path_factory):
         return real_write(workdir, results, extras)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ev, "sgv_rerank", rerank_spy)
+        mp.setattr(rerank, "sgv_rerank", rerank_spy)
         mp.setattr(report, "write_report", write_spy)
         results = pipeline.run_experiment(c, copy, stages=["evaluate"])
     return c, copy, results, seen

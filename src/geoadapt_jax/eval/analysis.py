@@ -241,20 +241,20 @@ def sgv_rank_fns(desc, src: dict, sgv: dict, seen: list):
       seen: receives the top-1 (q_rows, db_rows, idx, -score) of every inter-sequence run pair,
         for :func:`top1_pr`.
     """
-    from geoadapt_jax.eval.rerank import sgv_rerank
+    from geoadapt_jax.eval import rerank
 
     k = int(sgv["k"])
 
     def inter_rank(q_rows, db_rows, depth):
         idx, _ = topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k))
-        rr = sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+        rr = rerank.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
                         src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
         seen.append((q_rows, db_rows, rr.rankings[:, 0], -rr.scores[:, 0].astype(np.float64)))
         return rr.rankings[:, :depth]
 
     def intra_rank(q_rows, db_valid, depth):
         idx, _ = topk_neighbours(desc[q_rows], desc, max(depth, k), db_valid=db_valid)
-        rr = sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
+        rr = rerank.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
                         src["xyz"], src["local"], src["mask"], **sgv)
         return rr.rankings[:, :depth], finite_distance(-rr.scores[:, 0])
 
