@@ -423,8 +423,6 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
 
 def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     from geoadapt_jax.data.mining import mine_pairs
-    from geoadapt_jax.train.config import resolve
-
     from geoadapt_jax.train import config as tc
 
     t_start = time.perf_counter()
@@ -464,10 +462,10 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     methods = {"source_only": params} if "evaluate" in plan else {}
     notes = []
     if "adapt" in plan:
-        pair_labels = labels.to_pair_labels(len(target_view), negatives=str(resolve(config, "pseudo")["negatives"]))
+        pair_labels = labels.to_pair_labels(len(target_view), negatives=str(stage_cfgs["gcc"].pseudo.negatives))
         # Anchors the batcher can use: a positive and a negative under the configured negatives rule.
         usable = int(pair_labels.valid_anchors().size)
-        tuples = int(resolve(config, "adapt")["tuples_per_batch"])
+        tuples = int(stage_cfgs["adapt"].adapt.tuples_per_batch)
         if usable < tuples:
             msg = (f"adaptation skipped: only {usable} target anchors have both a pseudo-positive "
                    f"(beta >= {labels.alpha_pos}) and a pseudo-negative (beta <= {labels.alpha_neg}), fewer than one "
@@ -480,8 +478,8 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
                                               stage_cfg=stage_cfgs["adapt"])
     if "supervised" in plan:
         # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
-        pr = resolve(config, "pretrain")
-        gt = mine_pairs(target_train.positions(), float(pr["pos_radius"]), float(pr["neg_radius"]))
+        pr = stage_cfgs["pretrain"].pretrain
+        gt = mine_pairs(target_train.positions(), float(pr.pos_radius), float(pr.neg_radius))
         methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh,
                                             stage_cfg=stage_cfgs["adapt"])
     results = None
