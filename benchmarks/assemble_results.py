@@ -4,9 +4,10 @@ Each benchmark writes its table with the command that reproduces it into
 benchmarks/results/<topic>.md (`--write`, `harness.write_table`), or its author pastes it there;
 this joins them in a fixed order.
 
-    .venv/bin/python -m benchmarks.assemble_results
+    .venv/bin/python -m benchmarks.assemble_results [--out FILE]
 """
 
+import argparse
 import pathlib
 
 from geoadapt_jax import atomic
@@ -25,14 +26,19 @@ Regenerate this file with `python -m benchmarks.assemble_results`.
 """
 
 
-def main():
-    here = pathlib.Path(__file__).parent
-    parts = {p.stem: p for p in (here / "results").glob("*.md")}
+def assemble(results_dir) -> str:
+    """RESULTS.md's text from the tables in ``results_dir`` (ORDER first, then the rest by name)."""
+    parts = {p.stem: p for p in pathlib.Path(results_dir).glob("*.md")}
     names = [n for n in ORDER if n in parts] + sorted(set(parts) - set(ORDER))
-    body = [HEADER]
-    for n in names:
-        body.append(parts[n].read_text().strip() + "\n")
-    atomic.write_text(here / "RESULTS.md", "\n".join(body))
+    return "\n".join([HEADER] + [parts[n].read_text().strip() + "\n" for n in names])
+
+
+def main(argv=None):
+    here = pathlib.Path(__file__).parent
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.assemble_results", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(here / "RESULTS.md"), help="where to write (default: benchmarks/RESULTS.md)")
+    args = ap.parse_args(argv)
+    atomic.write_text(args.out, assemble(here / "results"))
 
 
 if __name__ == "__main__":

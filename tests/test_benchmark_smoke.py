@@ -32,3 +32,28 @@ def test_smoke(topic, measurement):
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     if measurement != "per-query":  # a sentence; every other benchmark prints a Markdown table
         assert "|---" in res.stdout, res.stdout[-2000:]
+
+
+def test_assemble_results_reproduces_the_committed_file(tmp_path):
+    # The README's command, written elsewhere: RESULTS.md is what the recorded tables assemble to.
+    out = tmp_path / "RESULTS.md"
+    res = subprocess.run([sys.executable, "-m", "benchmarks.assemble_results", "--out", str(out)], cwd=REPO_ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    text = out.read_text()
+    assert text == (REPO_ROOT / "benchmarks" / "RESULTS.md").read_text()
+    for topic in ("pseudo_label_scale", "demo", "kitti_bev"):
+        first = (REPO_ROOT / "benchmarks" / "results" / f"{topic}.md").read_text().strip().splitlines()[0]
+        assert first in text
+
+
+@pytest.mark.slow
+def test_pseudo_label_options_on_a_pipeline_workdir(smoke_run):
+    # The one measurement that needs a finished workdir: the smoke run's, as the pipeline wrote it.
+    _, work, _ = smoke_run
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    cmd = [sys.executable, "-m", "benchmarks.pseudo_labels", "options", "--smoke", "--workdir", str(work),
+           "--options", "iters5"]
+    res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    assert "| iters5 |" in res.stdout and "reproduces the workdir's betas exactly: True" in res.stdout, res.stdout[-2000:]
