@@ -71,6 +71,14 @@ def argmin_block() -> int:
     return testing.kernel_sizes()[0]
 
 
+def set_matching(argmin_block: int, match_bytes: int) -> tuple[int, int]:
+    """Sets the matching's argmin block and step size for the rest of the process (read when a
+    call is traced); returns the previous pair."""
+    from geoadapt_jax.gcc import batched
+
+    return batched.set_kernel_sizes(argmin_block=int(argmin_block), match_bytes=int(match_bytes))
+
+
 def matching(argmin_block: int, match_bytes: int):
     """Context with the matching's argmin block and step size set (read when a call is traced);
     ``(1, 4 << 20)`` is the route before the blocked argmin (a tournament over all rows in 4 MiB

@@ -82,7 +82,8 @@ import numpy as np
 from jax import lax
 
 from benchmarks import _internals, harness
-from geoadapt_jax import gcc
+from geoadapt_jax import gcc, testing
+from geoadapt_jax.gcc import batched
 
 DOCS_GCC = harness.ROOT / "docs" / "gcc.md"
 MODULE = "benchmarks.gcc"
@@ -322,7 +323,7 @@ def throughput(args):
             for _ in range(2):
                 t_q = min(t_q, harness.timeit(lambda: f_q(params, query, cands, config=cfg).block_until_ready(), reps, budget / 2))
             row = {"N": n, "iters": it, "jax_pairs_s": p / t_jax, "xla_temp_mib": temp / 2**20,
-                   "chunk": gcc.auto_chunk_size(p, n, n, cfg), "ref_pairs_s": p / t_ref,
+                   "chunk": testing.auto_chunk_size(p, n, n, cfg), "ref_pairs_s": p / t_ref,
                    "speedup_vs_ref": t_ref / t_jax, "ref_diff": float(np.abs(got - want).max()),
                    "query_pairs_s": p / t_q, "query_temp_mib": temp_q / 2**20,
                    "query_diff": float(np.abs(got_q - got).max())}
@@ -415,7 +416,7 @@ def floor_steps(n, it, k=50, torch=None, rounds=4):
     build_j = jax.jit(jax.vmap(build))
     fns["build M (50 matrices)"] = (lambda: build_j(cb).block_until_ready(), k)
     mats = build_j(cb)
-    chunk = gcc.auto_chunk_size(k, n, n, cfg)
+    chunk = testing.auto_chunk_size(k, n, n, cfg)
     ones = jnp.ones((n,), jnp.float32)
 
     def pi(m):
@@ -547,7 +548,7 @@ def candidate_sets(args):
     def repeated(p, an, cs):  # the route before: every pair on its own
         rep = {f: jnp.repeat(an[f], k, axis=0) for f in an}
         flat = {f: cs[f].reshape((a_n * k,) + cs[f].shape[2:]) for f in cs}
-        prof, _, score = gcc.pair_profiles_and_scores(rep, flat, cfg)
+        prof, _, score = batched.pair_profiles_and_scores(rep, flat, cfg)
         logits = classifier.candidate_logits(p, prof.reshape(a_n, k, -1), score.reshape(a_n, k), cfg)
         return jax.nn.sigmoid(logits)
 

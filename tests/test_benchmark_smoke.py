@@ -30,7 +30,11 @@ def test_smoke(topic, measurement):
     cmd = [sys.executable, "-m", f"benchmarks.{topic}", *([measurement] if measurement else []), "--smoke"]
     res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
-    if measurement != "per-query":  # a sentence; every other benchmark prints a Markdown table
+    if measurement == "per-query":  # a sentence
+        assert "pairs/s" in res.stdout, res.stdout[-2000:]
+    elif (topic, measurement) == ("pseudo_labels", "throughput"):  # indented lines, recorded as a code block
+        assert "end-to-end pseudo-labelling" in res.stdout and "clouds/s" in res.stdout, res.stdout[-2000:]
+    else:  # every other benchmark prints a Markdown table
         assert "|---" in res.stdout, res.stdout[-2000:]
 
 
