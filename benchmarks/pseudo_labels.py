@@ -308,6 +308,7 @@ def _load(workdir: pathlib.Path):
     import ml_collections
 
     from geoadapt_jax import data, pipeline
+    from geoadapt_jax import workdir as workdir_lib
 
     config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
     model_cfg, pre, gcc_cfg = pipeline.model_configs(config)
@@ -315,8 +316,8 @@ def _load(workdir: pathlib.Path):
     sec = config.target
     root = sec.root if sec.get("generate") is None else os.path.join(sec.root, f"{sec.generate.world}_{sec.generate.sensor}")
     target = data.loader(sec.kind)(root, **dict(sec.get("args") or {})).subset("train")
-    model = pipeline.load_params(workdir / "params" / "pretrain.msgpack")
-    gparams = pipeline.load_params(workdir / "params" / "gcc.msgpack")
+    model = workdir_lib.stage_params(workdir, "pretrain")
+    gparams = workdir_lib.stage_params(workdir, "gcc")
     return config, target, model, model_cfg, gparams, gcc_cfg, pre["target"]
 
 

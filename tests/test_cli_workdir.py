@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
@@ -37,7 +38,13 @@ def test_workdir_root_config_is_not_checkpoint_metadata(smoke_run):
     cfg = json.loads((work / "config.json").read_text())
     assert "experiment" in cfg and "kind" not in cfg  # the experiment's config sits at the root
     b = load_bundle(work)
-    assert b.meta["stage"] == "adapt" and b.gcc_params is not None  # adapt, plus the GCC
+    assert b.path == str(work / "bundles" / "adapt") and b.gcc_params is not None  # adapt, plus the GCC
+    assert b.meta["meta"]["stage"] == "adapt"
+    # Every stage's bundle: gcc's is the pre-trained model with its classifier, pretrain's has none.
+    pre, gcc_b = load_bundle(work / "bundles" / "pretrain"), load_bundle(work / "bundles" / "gcc")
+    assert pre.gcc_params is None and gcc_b.gcc_cfg == b.gcc_cfg
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(pre.params), jax.tree.leaves(gcc_b.params)))
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(gcc_b.gcc_params), jax.tree.leaves(b.gcc_params)))
     assert load_bundle(work / "checkpoints" / "pretrain").meta["stage"] == "pretrain"
     assert load_bundle(work / "checkpoints" / "supervised").meta["stage"] == "supervised"
     # A stage folder takes the GCC beside it.
@@ -56,13 +63,16 @@ def test_non_checkpoint_config_names_the_folder(tmp_path):
 def test_embed_evaluate_index_with_every_checkpoint_form(smoke_run, folder, tmp_path, capsys):
     _, work, _ = smoke_run
     d_work = _embed(work, folder, tmp_path / "w.npz")
-    d_adapt = _embed(work / "checkpoints" / "adapt", folder, tmp_path / "a.npz")
-    d_pre = _embed(work / "checkpoints" / "pretrain", folder, tmp_path / "p.npz")
-    d_sup = _embed(work / "checkpoints" / "supervised", folder, tmp_path / "s.npz")
+    d_adapt = _embed(work / "bundles" / "adapt", folder, tmp_path / "a.npz")
+    d_pre = _embed(work / "bundles" / "pretrain", folder, tmp_path / "p.npz")
+    d_sup = _embed(work / "bundles" / "supervised", folder, tmp_path / "s.npz")
     assert d_work.shape == (folder["n"], 64) and np.isfinite(d_work).all()
     np.testing.assert_array_equal(d_work, d_adapt)  # the workdir is its adapted model
     assert np.abs(d_work - d_pre).max() > 1e-4 and np.abs(d_sup - d_pre).max() > 1e-4  # control: other weights
-    for ckpt in (work, work / "checkpoints" / "pretrain"):
+    # The training checkpoints hold the same weights as the bundles.
+    np.testing.assert_array_equal(_embed(work / "checkpoints" / "adapt", folder, tmp_path / "ca.npz"), d_adapt)
+    np.testing.assert_array_equal(_embed(work / "checkpoints" / "pretrain", folder, tmp_path / "cp.npz"), d_pre)
+    for ckpt in (work, work / "bundles" / "gcc", work / "checkpoints" / "pretrain"):
         assert cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(folder["dir"]),
                          "--poses", str(folder["poses"]), "--time-window", "5"]) == 0
         out = capsys.readouterr().out
@@ -83,9 +93,12 @@ def test_adapt_from_a_workdir_writes_a_bundle_the_other_commands_take(smoke_run,
     said = capsys.readouterr().out
     assert "wrote adapted bundle" in said and "no ground truth read" in said
     bundle = out / "bundle"
-    assert load_bundle(bundle).meta["meta"]["adapted_from"] == str(work / "checkpoints" / "adapt")
+    assert load_bundle(bundle).meta["meta"]["adapted_from"] == str(work / "bundles" / "adapt")
     d = _embed(bundle, folder, tmp_path / "b.npz")
     assert d.shape == (folder["n"], 64) and np.isfinite(d).all()
-    # geoadapt adapt's own workdir loads too: its adapt checkpoint holds the weights of the bundle.
-    assert load_bundle(out).meta["stage"] == "adapt"
-    np.testing.assert_array_equal(_embed(out, folder, tmp_path / "o.npz"), d)
+    # geoadapt adapt's own workdir loads too (its final bundle), and its adapt stage's bundle and
+    # training checkpoint hold the same weights, with the GCC.
+    assert load_bundle(out).path == str(bundle)
+    assert load_bundle(out / "bundles" / "adapt").gcc_params is not None
+    for form in (out, out / "bundles" / "adapt", out / "checkpoints" / "adapt"):
+        np.testing.assert_array_equal(_embed(form, folder, tmp_path / "o.npz"), d)

@@ -28,6 +28,7 @@ from geoadapt_jax.data import PreprocessConfig
 from geoadapt_jax.io import DataFormatError
 from geoadapt_jax.models import ModelConfig, init_model
 from geoadapt_jax.train import CheckpointManager, create_train_state, read_checkpoint_meta
+from geoadapt_jax.workdir import stage_params, tree_digest
 from test_crash_resume import smoke_config
 
 
@@ -138,33 +139,42 @@ def test_damaged_pseudo_label_file_names_the_file(tmp_path):
             pl.PseudoLabels.load(path)
 
 
-def test_damaged_params_file_names_the_file(tmp_path):
-    p = tmp_path / "params" / "x.msgpack"
-    pipeline.save_params(p, {"a": np.arange(3.0)})
+def test_damaged_params_file_of_an_earlier_workdir_names_the_file(tmp_path):
+    from flax import serialization
+
+    from geoadapt_jax.workdir import load_params
+
+    p = tmp_path / "params" / "x.msgpack"  # the parameter file earlier versions wrote per stage
+    p.parent.mkdir()
+    p.write_bytes(serialization.msgpack_serialize({"a": np.arange(3.0)}))
+    np.testing.assert_array_equal(load_params(p)["a"], np.arange(3.0))
     p.write_bytes(p.read_bytes()[:-5])
-    with pytest.raises(DataFormatError, match=f"{p}: expected parameters"):
-        pipeline.load_params(p)
+    with pytest.raises(DataFormatError, match=f"{p}: expected a parameter tree"):
+        load_params(p)
 
 
 # ------------------------------------------------------------------ in a workdir
 def test_damaged_or_unmarked_outputs_make_their_stage_run_again(smoke_run, tmp_path, capsys):
-    """pseudo_labels.npz with a flipped bit, params/gcc.msgpack deleted (a marker without its
-    output), the pretrain marker garbled, the pseudo_label marker gone (an output without its
-    marker): each stage says why it runs again, and the outputs come back byte-identical."""
+    """pseudo_labels.npz with a flipped bit, a file of the GCC's bundle deleted (a marker without
+    its output), the pretrain marker garbled, the pseudo_label marker gone (an output without its
+    marker): each stage says why it runs again, and the outputs come back identical (the labels
+    to the byte, the bundles' parameters to the bit)."""
     c, ref, _ = smoke_run
     work = tmp_path / "work"
     shutil.copytree(ref, work, ignore=shutil.ignore_patterns(".lock"))
     _flip(work / "pseudo_labels.npz", 0.6)
-    (work / "params" / "gcc.msgpack").unlink()
+    gone = work / "bundles" / "gcc" / "config.json"
+    gone.unlink()
     (work / "stages" / "pretrain.json").write_text("{not json")
     pipeline.run_experiment(smoke_config(c.source.root), work, stages=["pretrain", "gcc", "pseudo_label"])
     out = capsys.readouterr().out
     assert "stage pretrain: its marker" in out and "unreadable" in out
-    assert f"stage gcc: its output {work / 'params' / 'gcc.msgpack'} is missing; running the stage again" in out
+    assert f"stage gcc: its output {gone} is missing; running the stage again" in out
     assert (f"stage pseudo_label: its output {work / 'pseudo_labels.npz'} does not match the checksum its stage "
             f"recorded") in out
-    for rel in ("params/pretrain.msgpack", "params/gcc.msgpack", "pseudo_labels.npz"):
-        assert (work / rel).read_bytes() == (ref / rel).read_bytes(), rel
+    for stage in ("pretrain", "gcc"):
+        assert tree_digest(stage_params(work, stage)) == tree_digest(stage_params(ref, stage)), stage
+    assert (work / "pseudo_labels.npz").read_bytes() == (ref / "pseudo_labels.npz").read_bytes()
     # Unchanged upstream outputs leave later stages alone: adapt's marker still holds.
     assert "stage adapt" not in out
     (work / "stages" / "pseudo_label.json").unlink()  # the labels are there, their marker is not
@@ -196,7 +206,7 @@ def test_resuming_stage_with_a_damaged_checkpoint_says_so_and_ends_identically(s
     work = tmp_path / "work"
     shutil.copytree(ref, work, ignore=shutil.ignore_patterns(".lock"))
     (work / "stages" / "pretrain.json").unlink()
-    (work / "params" / "pretrain.msgpack").unlink()
+    shutil.rmtree(work / "bundles" / "pretrain")
     ckdir = work / "checkpoints" / "pretrain"
     (step,) = [p for p in ckdir.iterdir() if p.name.isdigit()]
     victim = _largest_file(step / "state")
@@ -205,5 +215,5 @@ def test_resuming_stage_with_a_damaged_checkpoint_says_so_and_ends_identically(s
         pipeline.run_experiment(smoke_config(c.source.root), work, stages=["pretrain"])
     assert f"checkpoint step {step.name} is damaged ({victim}" in caplog.text
     assert "no earlier step to fall back to" in caplog.text
-    assert (work / "params" / "pretrain.msgpack").read_bytes() == (ref / "params" / "pretrain.msgpack").read_bytes()
+    assert tree_digest(stage_params(work, "pretrain")) == tree_digest(stage_params(ref, "pretrain"))
     assert any((work / "checkpoints" / "pretrain.damaged").iterdir())

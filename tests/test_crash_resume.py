@@ -34,15 +34,16 @@ from _paths import REPO_ROOT
 from experiments import synthetic_urban_to_forest
 from geoadapt_jax import atomic, faults, pipeline
 from geoadapt_jax.data import DatasetNotFoundError, load_synthetic
+from geoadapt_jax.workdir import stage_params, tree_digest
 
 # Stages in order, with the workdir paths each one writes (what a run killed inside a stage has
 # not yet written, and what a copy of a finished run loses to start there).
 STAGE_OUTPUTS = {
-    "pretrain": ["params/pretrain.msgpack", "pretrain_val.json", "pretrain_val.json.untrained", "checkpoints/pretrain"],
-    "gcc": ["params/gcc.msgpack", "gcc_val.json", "checkpoints/gcc"],
+    "pretrain": ["bundles/pretrain", "pretrain_val.json", "pretrain_val.json.untrained", "checkpoints/pretrain"],
+    "gcc": ["bundles/gcc", "gcc_val.json", "checkpoints/gcc"],
     "pseudo_label": ["pseudo_labels.npz"],
-    "adapt": ["params/adapt.msgpack", "checkpoints/adapt"],
-    "supervised": ["params/supervised.msgpack", "checkpoints/supervised"],
+    "adapt": ["bundles/adapt", "checkpoints/adapt"],
+    "supervised": ["bundles/supervised", "checkpoints/supervised"],
     "evaluate": ["results.json", "report.md", "plots"],
 }
 
@@ -114,7 +115,8 @@ def assert_same_outputs(work: pathlib.Path, ref: pathlib.Path):
     for name in plots:
         assert (work / "plots" / name).read_bytes() == (ref / "plots" / name).read_bytes(), name
     for name in ("pretrain", "gcc", "adapt", "supervised"):
-        assert (work / "params" / f"{name}.msgpack").read_bytes() == (ref / "params" / f"{name}.msgpack").read_bytes()
+        # Bundles carry orbax's save times, so their parameters, not their bytes, are compared.
+        assert tree_digest(stage_params(work, name)) == tree_digest(stage_params(ref, name)), name
     assert (work / "pseudo_labels.npz").read_bytes() == (ref / "pseudo_labels.npz").read_bytes()
     assert not temp_files(work), f"temporaries left behind: {temp_files(work)}"
 
@@ -194,7 +196,7 @@ def test_adapt_killed_while_saving_its_bundle_leaves_no_loadable_half_and_resume
 
     assert cli.main(argv(tmp_path / "uninterrupted")) == 0
     work = tmp_path / "work"
-    run_killed_at([sys.executable, "-m", "geoadapt_jax.cli", *argv(work)], "checkpoint-save:bundle")
+    run_killed_at([sys.executable, "-m", "geoadapt_jax.cli", *argv(work)], "checkpoint-save:bundle:bundle")
     with pytest.raises(FileNotFoundError, match="no complete checkpoint step"):
         load_bundle(work / "bundle")  # its config.json is there, its weights are not: never loaded
     assert cli.main(argv(work)) == 0  # the plain re-run
@@ -220,7 +222,7 @@ STAGE_KILLS = [
     "write-half:pretrain_val.json.untrained",
     "train-step:pretrain@2",
     "checkpoint-saved:pretrain",            # the last epoch's checkpoint, before params and marker
-    "write-half:pretrain.msgpack",
+    "checkpoint-saved:bundle:pretrain",     # the pre-trained bundle written, its marker not
     "write-tmp:pretrain.json",              # the marker written, not renamed: an output without its marker
     "train-epoch:gcc",
     "write-half:gcc_val.json",
@@ -229,7 +231,7 @@ STAGE_KILLS = [
     "write-tmp:pseudo_labels.npz",
     "train-step:adapt@1",
     "checkpoint-saved:adapt",
-    "write-tmp:adapt.msgpack",
+    "checkpoint-save:bundle:adapt",         # adaptation trained, its bundle not yet written
     "stage-start:supervised",
     "checkpoint-saved:supervised",
     "evaluate:geoadapt",

@@ -31,13 +31,14 @@ pytestmark = pytest.mark.skipif(not (BEV05 / "pose.txt").is_file(), reason=f"rea
 def bev_smoke(smoke_run, tmp_path_factory):
     _, work, _ = smoke_run
     w = tmp_path_factory.mktemp("bev_smoke") / "work"
-    for part in ("stages/pretrain.json", "stages/gcc.json", "params/pretrain.msgpack", "params/gcc.msgpack",
+    for part in ("stages/pretrain.json", "stages/gcc.json",
                  "pretrain_val.json", "gcc_val.json"):
         if (work / part).is_file():  # the stage markers record the validation files among their outputs
             (w / part).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy(work / part, w / part)
     for stage in ("pretrain", "gcc"):
         shutil.copytree(work / "checkpoints" / stage, w / "checkpoints" / stage)
+        shutil.copytree(work / "bundles" / stage, w / "bundles" / stage)
     cmd = [sys.executable, "-m", "experiments.run", "--config=experiments/synthetic_urban_to_kitti_bev.py:smoke",
            f"--config.source.root={work.parent / 'data'}", f"--config.target.root={BEV05}",
            "--config.distributed.data_parallel=False", f"--workdir={w}"]

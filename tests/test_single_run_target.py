@@ -47,11 +47,12 @@ def single_run(smoke_run, tmp_path_factory):
     cfg = c.copy_and_resolve_references()
     cfg.target = dataset("folder", str(scans), "one-run forest", poses=str(poses))
     w = tmp / "work"
-    for part in ("stages/pretrain.json", "stages/gcc.json", "params/pretrain.msgpack", "params/gcc.msgpack"):
+    for part in ("stages/pretrain.json", "stages/gcc.json"):
         (w / part).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(work / part, w / part)
     for stage in ("pretrain", "gcc"):
         shutil.copytree(work / "checkpoints" / stage, w / "checkpoints" / stage)
+        shutil.copytree(work / "bundles" / stage, w / "bundles" / stage)
     results = pipeline.run_experiment(cfg, w)
     return cfg, w, results, times
 

@@ -13,8 +13,9 @@ one loaded, or loading stops with a message naming the damaged file):
 `load_bundle` rebuilds the configs from config.json, derives the parameter template from them
 with `jax.eval_shape` (nothing is allocated before the restore) and returns a `Bundle`. It also
 reads the checkpoints a training run leaves in its workdir (``W/checkpoints/{pretrain,adapt}``
-hold a `TrainState`, ``W/checkpoints/gcc`` the classifier), so ``load_bundle(W)`` works on the
-output of ``make demo`` or of ``geoadapt adapt`` directly.
+hold a `TrainState`, ``W/checkpoints/gcc`` the classifier) and the bundles a pipeline run writes
+per stage (``W/bundles/<stage>``), so ``load_bundle(W)`` works on the output of ``make demo`` or
+of ``geoadapt adapt`` directly.
 
 `check_preprocessing` compares the preprocessing a bundle was trained with against a dataset's
 (or a config's) before any work starts, and names both values of every field that differs.
@@ -115,7 +116,7 @@ def save_bundle(path, model_cfg: ModelConfig, preprocess_cfg: PreprocessConfig, 
         "gcc": None if gcc_cfg is None else dataclasses.asdict(gcc_cfg),
         "meta": dict(meta or {}),
     }
-    with CheckpointManager(path, meta=config, max_to_keep=1) as mgr:
+    with CheckpointManager(path, meta=config, max_to_keep=1, label=f"bundle:{os.path.basename(path)}") as mgr:
         step = (mgr.latest_step() or 0) + 1 if mgr.latest_step() is not None else 0
         mgr.save(step, {"model": params, "gcc": {} if gcc_params is None else gcc_params}, force=True)
         mgr.wait_until_finished()
@@ -171,12 +172,20 @@ def _train_state_params(directory: str, template):
 
 
 def _load_training_run(path: str) -> Bundle:
+    # The bundle `geoadapt adapt` ends with, else the newest one a pipeline run wrote (adapt's
+    # carries the GCC, the GCC stage's is the pre-trained model with its classifier); workdirs of
+    # earlier versions have none and are read from their training checkpoints.
+    for rel in ("bundle", "bundles/adapt", "bundles/gcc", "bundles/pretrain"):
+        b = os.path.join(path, rel)
+        if os.path.isfile(os.path.join(b, META_FILE)):
+            return _load_bundle_dir(b, read_checkpoint_meta(b))
     ck = os.path.join(path, "checkpoints")
     stage = next((s for s in ("adapt", "pretrain") if os.path.isfile(os.path.join(ck, s, META_FILE))), None)
     if stage is None:
         raise FileNotFoundError(
             f"{path}: neither a bundle ({META_FILE} with kind {BUNDLE_KIND!r}) nor a training workdir "
-            f"(checkpoints/adapt or checkpoints/pretrain with {META_FILE})"
+            f"(bundles/adapt, bundles/gcc or bundles/pretrain, or checkpoints/adapt or checkpoints/pretrain with "
+            f"{META_FILE})"
         )
     return _load_stage(os.path.join(ck, stage), gcc_dir=os.path.join(ck, "gcc"))
 
@@ -203,10 +212,12 @@ def load_bundle(path) -> Bundle:
     """Load a bundle folder, a training stage folder or a whole training workdir.
 
     Args:
-      path: a folder written by `save_bundle`; or ``W/checkpoints/<stage>`` of a training run
+      path: a folder written by `save_bundle` (e.g. ``W/bundles/<stage>`` of a pipeline run,
+        ``W/bundle`` of ``geoadapt adapt``); or ``W/checkpoints/<stage>`` of a training run
         (pretrain, adapt or supervised, plus checkpoints/gcc beside it when present); or a
-        workdir ``W`` of ``python -m experiments.run`` or ``geoadapt adapt`` (takes
-        checkpoints/adapt, else checkpoints/pretrain, plus checkpoints/gcc when present). The
+        workdir ``W`` (takes ``W/bundle``, which ``geoadapt adapt`` ends with, else bundles/adapt,
+        else bundles/gcc, else bundles/pretrain; a workdir of an earlier version, which has
+        none, from checkpoints/adapt, else checkpoints/pretrain, plus checkpoints/gcc). The
         experiment config at a workdir's root is never read as checkpoint metadata.
 
     Returns:
@@ -240,7 +251,7 @@ def _folder_kind(path: str, meta: dict | None) -> str:
         return "bundle"
     if meta is not None and "stage" in meta and ("model" in meta or meta.get("stage") == "gcc"):
         return "stage"
-    if os.path.isdir(os.path.join(path, "checkpoints")):
+    if os.path.isdir(os.path.join(path, "checkpoints")) or os.path.isdir(os.path.join(path, "bundles")):
         return "workdir"
     if meta is not None:
         raise FileNotFoundError(

@@ -276,7 +276,7 @@ def _adapt_in(run, args, b, view, config, k) -> int:
         params = b.params
     else:
         pair_labels = labels.to_pair_labels(len(view), negatives=str(config.pseudo.negatives))
-        params = pipeline.adapt_stage(config, run, b.params, view, pair_labels)
+        params = pipeline.adapt_stage(config, run, b.params, view, pair_labels, gcc_params=b.gcc_params)
     out = save_bundle(os.path.join(args.workdir, "bundle"), b.model_cfg, b.preprocess_cfg, params, b.gcc_cfg, b.gcc_params,
                       meta={"adapted_from": b.path, "target_folder": os.path.abspath(args.data), "epochs": int(args.epochs),
                             "pseudo_labels": st})

@@ -27,10 +27,10 @@ from geoadapt_jax.data.registry import holdout_split, open_dataset
 from geoadapt_jax.eval.analysis import EvalProtocol, evaluate_method, pair_distances
 from geoadapt_jax.eval.analysis import eval_protocol as _protocol_of
 from geoadapt_jax.eval.analysis import pseudo_label_distances, scancontext_rank_fns, sgv_description, sgv_rank_fns, top1_pr
-from geoadapt_jax.workdir import Run, jax_to_numpy, load_params, read_json, save_params, tree_digest, write_json
+from geoadapt_jax.workdir import Run, jax_to_numpy, read_json, tree_digest, write_json
 
-__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "load_params", "model_configs",
-           "open_dataset", "plan_stages", "resolved_sections", "run_experiment", "save_params", "stage_config"]
+__all__ = ["ALL_STAGES", "STAGES", "EvalProtocol", "Run", "Stage", "eval_protocol", "model_configs", "open_dataset",
+           "plan_stages", "resolved_sections", "run_experiment", "stage_config"]
 
 log = logging.getLogger("geoadapt_jax.pipeline")
 
@@ -110,7 +110,7 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None, stage_
     from geoadapt_jax.train import run_pretrain
 
     if run.done("pretrain"):
-        return load_params(run.params_path("pretrain"))
+        return run.load_stage("pretrain")
     stage_cfg = tc.pretrain_stage_config(config) if stage_cfg is None else stage_cfg
     _say(f"stage pretrain: {len(source_train)} source scans, {stage_cfg.pretrain.epochs} epochs")
     faults.point("stage-start:pretrain")
@@ -119,11 +119,12 @@ def pretrain_stage(config, run: Run, source_train, source_val, mesh=None, stage_
         # Host copies: the training steps donate their state, so device buffers handed to a later
         # stage could be consumed by it.
         params = jax_to_numpy(run_pretrain(stage_cfg, source_train, source_val, str(run.workdir), mesh=mesh))
-    save_params(run.params_path("pretrain"), params)
+    model_cfg, pre, _ = model_configs(config)
+    files = run.save_stage("pretrain", model_cfg, pre["source"], params)
     vp = run.workdir / "pretrain_val.json"
     val = read_json(vp)
     sections = resolved_sections(config)
-    run.mark("pretrain", time.perf_counter() - t0, outputs=[run.params_path("pretrain")] + ([vp] if val else []),
+    run.mark("pretrain", time.perf_counter() - t0, outputs=files + ([vp] if val else []),
              validation=val, config={k: sections[k] for k in ("pretrain", "model", "augment")},
              preprocess=sections["preprocess"]["source"],
              nonfinite_points=_report_nonfinite("pretrain", tally))
@@ -142,7 +143,7 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
 
     inputs = {"model params": tree_digest(model_params)}
     if run.done("gcc", inputs):
-        return load_params(run.params_path("gcc"))
+        return run.load_stage("gcc")
     _say("stage gcc: training the Geometric Consistency Classifier on source pairs (encoder frozen)")
     faults.point("stage-start:gcc")
     t0 = time.perf_counter()
@@ -150,10 +151,12 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
         stage_cfg = tc.gcc_stage_config(config) if stage_cfg is None else stage_cfg
         gcc_params = jax_to_numpy(run_gcc_training(stage_cfg, model_params, model_cfg, source_train, str(run.workdir),
                                                    mesh=mesh))
-    save_params(run.params_path("gcc"), gcc_params)
+    # The bundle of the pre-trained model with its classifier: what pseudo-labelling uses.
+    _, pre, gcc_cfg = model_configs(config)
+    files = run.save_stage("gcc", model_cfg, pre["source"], model_params, gcc_cfg, gcc_params)
     vp = run.workdir / "gcc_val.json"
     val = read_json(vp)
-    run.mark("gcc", time.perf_counter() - t0, outputs=[run.params_path("gcc")] + ([vp] if val else []), inputs=inputs,
+    run.mark("gcc", time.perf_counter() - t0, outputs=files + ([vp] if val else []), inputs=inputs,
              validation=val, config={"gcc": resolved_sections(config)["gcc"]}, candidates=val.get("candidates"),
              nonfinite_points=_report_nonfinite("gcc", tally))
     return gcc_params
@@ -206,16 +209,19 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     return labels
 
 
-def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None, stage_cfg=None):
+def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = "adapt", mesh=None, stage_cfg=None,
+                gcc_params=None):
     """Re-trains encoder + global head on ``labels`` (a ``data.PairLabels`` over the view;
-    stage_cfg: ``train.config.AdaptStageConfig``, built from ``config`` when None)."""
+    stage_cfg: ``train.config.AdaptStageConfig``, built from ``config`` when None). Its bundle
+    carries the GCC when ``gcc_params`` are given (the adapted model keeps the source's local
+    decoder, which the GCC was trained on)."""
     from geoadapt_jax import io
     from geoadapt_jax.train import config as tc
     from geoadapt_jax.train import run_adapt
 
     inputs = {"initial params": tree_digest(init_params), "labels": labels.fingerprint()}
     if run.done(name, inputs):
-        return load_params(run.params_path(name))
+        return run.load_stage(name)
     stage_cfg = tc.adapt_stage_config(config) if stage_cfg is None else stage_cfg
     _say(f"stage {name}: re-training on {len(target_view)} target clouds, {stage_cfg.adapt.epochs} epochs")
     faults.point(f"stage-start:{name}")
@@ -223,8 +229,9 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
     with io.count_nonfinite() as tally:
         params = jax_to_numpy(run_adapt(stage_cfg, target_view, labels, init_params, str(run.workdir), name=name,
                                         mesh=mesh))
-    save_params(run.params_path(name), params)
-    run.mark(name, time.perf_counter() - t0, outputs=[run.params_path(name)], inputs=inputs,
+    model_cfg, pre, gcc_cfg = model_configs(config)
+    files = run.save_stage(name, model_cfg, pre["target"], params, None if gcc_params is None else gcc_cfg, gcc_params)
+    run.mark(name, time.perf_counter() - t0, outputs=files, inputs=inputs,
              config={"adapt": resolved_sections(config)["adapt"]}, nonfinite_points=_report_nonfinite(name, tally))
     return params
 
@@ -358,7 +365,7 @@ class Stage:
     reads_if_done: stages whose outputs it reads only when they completed once (their marker
       exists): evaluation reports every method that was trained, and trains none itself.
     outputs: what it writes into the workdir (besides its marker ``stages/<name>.json`` and its
-      ``checkpoints/<name>/``).
+      ``checkpoints/<name>/``); a folder ends in "/".
     """
 
     name: str
@@ -368,11 +375,11 @@ class Stage:
 
 
 STAGES = (
-    Stage("pretrain", outputs=("params/pretrain.msgpack", "pretrain_val.json")),
-    Stage("gcc", needs=("pretrain",), outputs=("params/gcc.msgpack", "gcc_val.json")),
+    Stage("pretrain", outputs=("bundles/pretrain/", "pretrain_val.json")),
+    Stage("gcc", needs=("pretrain",), outputs=("bundles/gcc/", "gcc_val.json")),
     Stage("pseudo_label", needs=("pretrain", "gcc"), outputs=("pseudo_labels.npz",)),
-    Stage("adapt", needs=("pretrain", "pseudo_label"), outputs=("params/adapt.msgpack",)),
-    Stage("supervised", needs=("pretrain",), outputs=("params/supervised.msgpack",)),
+    Stage("adapt", needs=("pretrain", "pseudo_label"), outputs=("bundles/adapt/",)),
+    Stage("supervised", needs=("pretrain",), outputs=("bundles/supervised/",)),
     Stage("evaluate", needs=("pretrain", "gcc"), reads_if_done=("pseudo_label", "adapt", "supervised"),
           outputs=("results.json", "report.md", "plots/")),
 )
@@ -475,13 +482,13 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
             methods["geoadapt"] = params
         else:
             methods["geoadapt"] = adapt_stage(config, run, params, target_view, pair_labels, mesh=mesh,
-                                              stage_cfg=stage_cfgs["adapt"])
+                                              stage_cfg=stage_cfgs["adapt"], gcc_params=gcc_params)
     if "supervised" in plan:
         # The same pose labels as pre-training's (positives within pos_radius, negatives beyond neg_radius).
         pr = stage_cfgs["pretrain"].pretrain
         gt = mine_pairs(target_train.positions(), float(pr.pos_radius), float(pr.neg_radius))
         methods["supervised"] = adapt_stage(config, run, params, target_train, gt, name="supervised", mesh=mesh,
-                                            stage_cfg=stage_cfgs["adapt"])
+                                            stage_cfg=stage_cfgs["adapt"], gcc_params=gcc_params)
     results = None
     if "evaluate" in plan:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,

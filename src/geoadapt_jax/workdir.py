@@ -4,8 +4,14 @@ A run of the main job (``pipeline.run_experiment``) keeps everything in one fold
 
     W/config.json             the experiment config as run
     W/stages/<stage>.json     a completed stage's marker (sha256 of its outputs and inputs)
-    W/params/<stage>.msgpack  a stage's parameters (flax msgpack of numpy arrays)
-    W/checkpoints/<stage>/    its orbax training checkpoints (resume; ``checkpoints.load_bundle``)
+    W/bundles/<stage>/        a stage's parameters as a model bundle (``checkpoints.save_bundle``:
+                              the model, its preprocessing, and the GCC once there is one)
+    W/checkpoints/<stage>/    its orbax training checkpoints (resume)
+
+Bundles are the one parameter format: each is what ``geoadapt embed / evaluate / index --checkpoint``
+takes, and ``checkpoints.load_bundle(W)`` picks the newest of them. Workdirs of earlier versions
+hold ``W/params/<stage>.msgpack`` instead (flax msgpack of the parameter tree); ``stage_params``
+and ``Run.load_stage`` still read those, and nothing writes them any more.
 
 This module owns that layout and nothing else: no stage logic, no datasets.
 """
@@ -22,7 +28,11 @@ import numpy as np
 
 from geoadapt_jax import atomic, faults
 
-__all__ = ["Run", "jax_to_numpy", "load_params", "read_json", "save_params", "tree_digest", "write_json"]
+__all__ = ["STAGE_PARTS", "Run", "jax_to_numpy", "load_params", "read_json", "stage_params", "tree_digest", "write_json"]
+
+# Which part of a stage's bundle is the stage's own output: the GCC stage's bundle holds the
+# pre-trained model it was trained on, and its own parameters are the classifier's.
+STAGE_PARTS = {"pretrain": "model", "gcc": "gcc", "adapt": "model", "supervised": "model"}
 
 
 def write_json(path: pathlib.Path, obj: Any) -> None:
@@ -42,15 +52,9 @@ def _say(msg: str) -> None:
     print(f"[geoadapt] {msg}", flush=True)
 
 
-def save_params(path: pathlib.Path, params) -> None:
-    """Writes a parameter pytree as flax msgpack, atomically."""
-    from flax import serialization
-
-    atomic.write_bytes(path, serialization.msgpack_serialize(jax_to_numpy(params)))
-
-
 def load_params(path: pathlib.Path):
-    """Reads a parameter pytree written by :func:`save_params` (nested dicts of numpy arrays).
+    """Reads a parameter pytree from a ``params/<stage>.msgpack`` of an earlier version's workdir
+    (flax msgpack; nested dicts of numpy arrays).
 
     Raises DataFormatError naming the file when it does not decode (truncated, damaged).
     """
@@ -63,11 +67,32 @@ def load_params(path: pathlib.Path):
     try:
         tree = serialization.msgpack_restore(data)
     except Exception as e:  # msgpack raises several unrelated types on damaged input
-        raise DataFormatError(f"{path}: expected parameters written by save_params, could not decode "
+        raise DataFormatError(f"{path}: expected a parameter tree in flax msgpack, could not decode "
                               f"{len(data)} bytes ({type(e).__name__}: {e})") from e
     if not isinstance(tree, dict):
         raise DataFormatError(f"{path}: expected a parameter tree (a mapping), decoded a {type(tree).__name__}")
     return tree
+
+
+def stage_params(workdir, stage: str):
+    """The parameters a completed stage of a workdir wrote: its bundle's model (pretrain, adapt,
+    supervised) or GCC (gcc) parameters, from ``W/bundles/<stage>``, or from the
+    ``W/params/<stage>.msgpack`` of a workdir written by an earlier version.
+
+    Raises FileNotFoundError naming both places when the stage wrote neither.
+    """
+    from geoadapt_jax.checkpoints import load_bundle
+
+    workdir = pathlib.Path(workdir)
+    if stage not in STAGE_PARTS:
+        raise ValueError(f"stage {stage!r} writes no parameters; those that do: {sorted(STAGE_PARTS)}")
+    bundle, legacy = workdir / "bundles" / stage, workdir / "params" / f"{stage}.msgpack"
+    if bundle.is_dir():
+        b = load_bundle(bundle)
+        return b.params if STAGE_PARTS[stage] == "model" else b.gcc_params
+    if legacy.is_file():
+        return load_params(legacy)
+    raise FileNotFoundError(f"{workdir}: stage {stage!r} wrote no parameters (neither {bundle} nor {legacy})")
 
 
 def jax_to_numpy(tree):
@@ -99,7 +124,6 @@ class Run:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self._lock = locking.FolderLock(self.workdir, "workdir").acquire() if lock else None
         (self.workdir / "stages").mkdir(exist_ok=True)
-        (self.workdir / "params").mkdir(exist_ok=True)
         if lock:
             # Half-written files of a killed run (never under a final name): safe to remove under the lock.
             for d in [self.workdir, *(q for q in self.workdir.rglob("*") if q.is_dir())]:
@@ -186,8 +210,32 @@ class Run:
                     {"stage": stage, "seconds": seconds, **info, "outputs": digests, "inputs": dict(inputs or {})})
         faults.point(f"stage-done:{stage}")
 
-    def params_path(self, name: str) -> pathlib.Path:
-        return self.workdir / "params" / f"{name}.msgpack"
+    def bundle_path(self, stage: str) -> pathlib.Path:
+        """``W/bundles/<stage>``: where the stage writes its parameters."""
+        return self.workdir / "bundles" / stage
+
+    def save_stage(self, stage: str, model_cfg, preprocess_cfg, params, gcc_cfg=None, gcc_params=None) -> list:
+        """Writes the stage's bundle (``checkpoints.save_bundle``; a bundle of an earlier attempt
+        of the stage is replaced) and returns its files, for the stage's marker."""
+        import shutil
+
+        from geoadapt_jax.checkpoints import save_bundle
+
+        path = self.bundle_path(stage)
+        if path.exists():
+            shutil.rmtree(path)  # an earlier attempt's, which its marker no longer vouches for
+        path.parent.mkdir(exist_ok=True)
+        save_bundle(path, model_cfg, preprocess_cfg, params, gcc_cfg, gcc_params,
+                    meta={"stage": stage})
+        return self.stage_files(stage)
+
+    def stage_files(self, stage: str) -> list:
+        """Every file of the stage's bundle, sorted (what its marker records checksums of)."""
+        return sorted(p for p in self.bundle_path(stage).rglob("*") if p.is_file())
+
+    def load_stage(self, stage: str):
+        """The parameters the stage wrote (see :func:`stage_params`)."""
+        return stage_params(self.workdir, stage)
 
     def timings(self) -> dict:
         out = {}

@@ -74,10 +74,13 @@ class CheckpointManager:
       given meta is a writer: it removes temporary folders of killed saves and moves damaged
       steps aside; without meta it only reads.
     max_to_keep: how many of the newest steps survive.
+    label: its name in ``faults`` points (``checkpoint-save:<label>``); default the folder's name.
     """
 
-    def __init__(self, directory: str | os.PathLike, meta: dict | None = None, max_to_keep: int = 3):
+    def __init__(self, directory: str | os.PathLike, meta: dict | None = None, max_to_keep: int = 3,
+                 label: str | None = None):
         self.directory = os.path.abspath(os.fspath(directory))
+        self.label = label or os.path.basename(self.directory)
         self.writer = meta is not None
         self.damaged: list[tuple[int, str]] = []  # (step, reason) of steps a restore found damaged
         self._save_error: atomic.WriteError | None = None
@@ -104,7 +107,7 @@ class CheckpointManager:
         the write (earlier steps are untouched).
         """
         step = int(step)
-        faults.point(f"checkpoint-save:{os.path.basename(self.directory)}")
+        faults.point(f"checkpoint-save:{self.label}")
         try:
             saved = self._mgr.save(
                 step,
@@ -117,7 +120,7 @@ class CheckpointManager:
             raise self._save_error from e
         if saved:
             self._write_manifest(step)
-            faults.point(f"checkpoint-saved:{os.path.basename(self.directory)}")
+            faults.point(f"checkpoint-saved:{self.label}")
         return saved
 
     def _write_error(self, step: int, e: Exception) -> atomic.WriteError:
