@@ -43,10 +43,11 @@ def _say(msg: str) -> None:
 
 def eval_protocol(target, config) -> EvalProtocol:
     """The evaluation protocol of a labelled target under an experiment config's ``eval``
-    section (``eval.analysis.eval_protocol`` on the resolved section)."""
-    from geoadapt_jax.train.config import resolve
+    section (``eval.analysis.eval_protocol`` on the typed section; ``config`` may be that
+    ``train.config.EvalSection`` itself)."""
+    from geoadapt_jax.train.config import EvalSection, typed_section
 
-    return _protocol_of(target, resolve(config, "eval"))
+    return _protocol_of(target, config if isinstance(config, EvalSection) else typed_section(config, "eval"))
 
 
 # ----------------------------------------------------------------------------- stage configs
@@ -163,10 +164,11 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
 
 
 def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gcc_cfg, target_view, pre_cfg,
-                       mesh=None):
+                       mesh=None, section=None):
     """Pseudo-labels of an unlabelled target view; returns ``pseudo_labels.PseudoLabels``.
 
     ``target_view`` is a ``data.UnlabeledView``: nothing here can read target poses.
+    section: ``train.config.PseudoSection`` (built from ``config`` when None).
     """
     import jax
 
@@ -178,10 +180,10 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     inputs = {"model params": tree_digest(model_params), "gcc params": tree_digest(gcc_params)}
     if run.done("pseudo_label", inputs):
         return pl.PseudoLabels.load(out)
-    from geoadapt_jax.train.config import resolve
+    from geoadapt_jax.train.config import typed_section
 
-    p = resolve(config, "pseudo")
-    _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p['k']} candidates each")
+    p = typed_section(config, "pseudo") if section is None else section
+    _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p.k} candidates each")
     faults.point("stage-start:pseudo_label")
     t0 = time.perf_counter()
     with io.count_nonfinite() as tally:
@@ -190,9 +192,9 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     if jax.process_count() > 1:
         # Each process scores its own anchors and writes a part; process 0 merges them.
         pl.pseudo_label_shard(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params, gcc_cfg,
-                              str(run.workdir), k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
-                              alpha_neg=float(p["alpha_neg"]), mesh=distributed.local_mesh(),
-                              pair_chunk=int(p["pair_chunk"]))
+                              str(run.workdir), k=int(p.k), alpha_pos=float(p.alpha_pos),
+                              alpha_neg=float(p.alpha_neg), mesh=distributed.local_mesh(),
+                              pair_chunk=int(p.pair_chunk))
         distributed.sync("pseudo_label_parts")
         if distributed.is_main_process():
             pl.merge_pseudo_label_parts(str(run.workdir), jax.process_count(), str(out))
@@ -200,12 +202,12 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
         labels = pl.PseudoLabels.load(out)
     else:
         labels = pl.generate_pseudo_labels(emb["global"], emb["xyz"], emb["local"], emb["mask"], gcc_params,
-                                           gcc_cfg, k=int(p["k"]), alpha_pos=float(p["alpha_pos"]),
-                                           alpha_neg=float(p["alpha_neg"]), pair_chunk=int(p["pair_chunk"]),
+                                           gcc_cfg, k=int(p.k), alpha_pos=float(p.alpha_pos),
+                                           alpha_neg=float(p.alpha_neg), pair_chunk=int(p.pair_chunk),
                                            progress=True, mesh=mesh)
         labels.save(out)
     run.mark("pseudo_label", time.perf_counter() - t0, outputs=[out], inputs=inputs,
-             config={"pseudo": dict(p)}, nonfinite_points=_report_nonfinite("pseudo_label", tally))
+             config={"pseudo": dataclasses.asdict(p)}, nonfinite_points=_report_nonfinite("pseudo_label", tally))
     return labels
 
 
@@ -237,20 +239,21 @@ def adapt_stage(config, run: Run, init_params, target_view, labels, name: str = 
 
 
 def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pre_cfg, gcc_params, gcc_cfg,
-                   labels=None, notes=(), proto: EvalProtocol | None = None):
-    """Evaluates every method on the target's evaluation protocol and writes the report."""
+                   labels=None, notes=(), proto: EvalProtocol | None = None, section=None):
+    """Evaluates every method on the target's evaluation protocol and writes the report
+    (section: ``train.config.EvalSection``, built from ``config`` when None)."""
     from geoadapt_jax import eval as ev
     from geoadapt_jax import io, report
     from geoadapt_jax import pseudo_labels as pl
     from geoadapt_jax.embedding import embed_clouds
     from geoadapt_jax.gcc.inspection import example_pairs
-    from geoadapt_jax.train.config import resolve
+    from geoadapt_jax.train.config import typed_section
 
     faults.point("stage-start:evaluate")
     t0 = time.perf_counter()
     tally = io.count_nonfinite().start()
-    e = resolve(config, "eval")
-    proto = eval_protocol(target, config) if proto is None else proto
+    e = typed_section(config, "eval") if section is None else section
+    proto = eval_protocol(target, e) if proto is None else proto
     rows, pos = proto.rows, proto.positions
     what = (f"inter-sequence protocol at {proto.radius:g} m" if proto.kind == "inter_sequence" else
             f"intra-sequence protocol (one run) at {proto.radius:g} m, {proto.time_window:g} s window")
@@ -280,22 +283,22 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     # Top-1 of each run pair of the ranking methods (SGV, ScanContext), for their inter-sequence
     # precision-recall curves: {method: [(q_rows, db_rows, idx, dist)]}.
     top1: dict[str, list] = {}
-    k_sgv = int(e["sgv_top_k"])
+    k_sgv = int(e.sgv_top_k)
     sgv_note = ""
-    if e["sgv"] and "source_only" in emb:
+    if e.sgv and "source_only" in emb:
         src = emb["source_only"]
         # SpectralGV's re-ranking: its iterations and feature normalisation, the GCC's d_thr and
         # correspondence count.
-        sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e["sgv_num_iters"]),
-                   num_corr=int(gcc_cfg.num_corr), normalize=e["sgv_normalize"])
+        sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e.sgv_num_iters),
+                   num_corr=int(gcc_cfg.num_corr), normalize=e.sgv_normalize)
         sgv_note = " " + sgv_description(sgv)
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
             inter_rank, intra_rank = sgv_rank_fns(emb[name]["global"], src, sgv, top1.setdefault(f"{name}_sgv", []))
             record(f"{name}_sgv", evaluate_method(proto, emb[name]["global"], inter_rank=inter_rank,
                                                   intra_rank=intra_rank))
 
-    if e["scancontext"]:
-        sc_cfg = ev.scancontext.ScanContextConfig(max_range=float(e["scancontext_max_range"]))
+    if e.scancontext:
+        sc_cfg = ev.scancontext.ScanContextConfig(max_range=float(e.scancontext_max_range))
         scs = ev.scancontext.describe_many([target.load(int(i))[:, :3] for i in rows], sc_cfg)
         sc_inter, sc_intra = scancontext_rank_fns(scs, sc_cfg, top1.setdefault("scancontext", []))
         record("scancontext", evaluate_method(proto, scs.reshape(len(scs), -1), inter_rank=sc_inter, intra_rank=sc_intra))
@@ -327,7 +330,7 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     extras["pr_curves"] = {name: curves[name] for name in methods if name in curves}
     if "source_only" in emb:
         extras["pairs"] = example_pairs(emb["source_only"], proto, gcc_params, gcc_cfg,
-                                         k=int(resolve(config, "pseudo")["k"]))
+                                         k=int(typed_section(config, "pseudo").k))
     ablation_path = run.workdir / "ablation.json"
     if ablation_path.is_file():
         extras["ablation"] = json.loads(ablation_path.read_text())
@@ -351,7 +354,8 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         "config": resolved_sections(config),
     }
     paths = report.write_report(run.workdir, results, extras)
-    run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]], config={"eval": e},
+    run.mark("evaluate", seconds, outputs=[paths["results"], paths["report"], *paths["plots"]],
+             config={"eval": dataclasses.asdict(e)},
              protocol=proto.kind, nonfinite_points=nonfinite)
     return results, paths
 
@@ -449,7 +453,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     plan = plan_stages(stages, run.marked)
     proto = None
     if "evaluate" in plan:
-        proto = eval_protocol(target, config)  # a target with nothing to evaluate stops here
+        proto = eval_protocol(target, stage_cfgs["eval"])  # a target with nothing to evaluate stops here
         _say(f"target evaluation: {proto.kind.replace('_', '-')} protocol, {int(proto.query.sum())} queries over "
              f"{len(np.unique(proto.run_ids))} run(s)")
     if len(target_view) < 2:
@@ -462,7 +466,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     labels = None
     if "pseudo_label" in plan:
         labels = pseudo_label_stage(config, run, params, model_cfg, gcc_params, gcc_cfg, target_view, pre["target"],
-                                    mesh)
+                                    mesh, section=stage_cfgs["pseudo"])
         st = labels_summary(labels)
         _say(f"  pseudo-labels: {st['anchors']} anchors, {st['positives']} positives, {st['negatives']} negatives, "
              f"{st['excluded_anchors']} anchors excluded")
@@ -492,7 +496,7 @@ def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:
     results = None
     if "evaluate" in plan:
         results, paths = evaluate_stage(config, run, target, methods, model_cfg, pre["target"], gcc_params, gcc_cfg,
-                                        labels, notes=notes, proto=proto)
+                                        labels, notes=notes, proto=proto, section=stage_cfgs["eval"])
         _say(f"report: {paths['report']}  results: {paths['results']}  plots: {len(paths['plots'])} in "
              f"{run.workdir / 'plots'}")
     _say(f"done in {time.perf_counter() - t_start:.0f} s")

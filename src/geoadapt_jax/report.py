@@ -450,7 +450,9 @@ def correspondences_figure(pairs: dict, *, max_lines: int = 300, gap: float = 10
         segs = np.stack([ca[order, :2], cb[order, :2] + shift], axis=1)
         lc = LineCollection(segs, colors=cmap(w[order]), linewidths=0.8)
         ax.add_collection(lc)
-        ax.set_aspect("equal")
+        # Equal scales by the data limits, not by shrinking the panel: a shrunk panel left its
+        # centred title hanging over the figure's edge.
+        ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(_wrap(f"{title}, {w.size} correspondences", 44))
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")

@@ -62,7 +62,9 @@ def test_loss_jit_matches_eager_and_local_term_matters():
     k = jax.random.key(3)
     eager, m_e = pretrain_loss(params, CFG, STEP, batch, k)
     jitted, m_j = jax.jit(pretrain_loss, static_argnums=(1, 2))(params, CFG, STEP, batch, k)
-    np.testing.assert_allclose(float(jitted), float(eager), rtol=1e-5)
+    # float32 sums over thousands of terms, fused and ordered differently by XLA per CPU model:
+    # 1.5e-5 apart on one of this suite's machines; the terms' own checks below stay at 1e-5.
+    np.testing.assert_allclose(float(jitted), float(eager), rtol=1e-4)
     np.testing.assert_allclose(float(m_e["loss"]), float(m_e["triplet"]) + float(m_e["local"]), rtol=1e-5)
     assert float(m_e["local"]) > 0
     trip_only, _ = pretrain_loss(params, CFG, dataclasses.replace(STEP, local_weight=0.0), batch, k)

@@ -62,6 +62,14 @@ def test_typed_sections_list_the_table_and_fill_defaults():
         tc.gcc_stage_config({"gcc": {"schedule": "linear"}})
     with pytest.raises(ValueError, match="num_points"):
         tc.pretrain_stage_config({"model": {"num_points": 64}, "preprocess": {"num_points": 128}})
+    # The eval section is checked when the stage configs are built, before any data is read.
+    with pytest.raises(ValueError, match="eval.protocol must be 'auto'.*got 'inter'"):
+        tc.stage_configs(ml_collections.ConfigDict({**common.base_config().to_dict(), "eval": {"protocol": "inter"}}))
+    with pytest.raises(ValueError, match="sgv_normalize must be 'channels' or 'none', got 'l2'"):
+        tc.typed_section({"eval": {"sgv_normalize": "l2"}}, "eval")
+    with pytest.raises(ValueError, match=r"eval: radius must be positive.*'radius': -3"):
+        tc.typed_section({"eval": {"radius": -3.0}}, "eval")
+    assert tc.typed_section({"eval": {"sgv_normalize": "none", "time_window": 5.0}}, "eval").time_window == 5.0
 
 
 def test_stage_configs_of_the_experiment_base_config():
@@ -71,6 +79,7 @@ def test_stage_configs_of_the_experiment_base_config():
     assert dataclasses.asdict(s["adapt"].adapt) == tc.resolve(base, "adapt")
     assert dataclasses.asdict(s["gcc"].train) == tc.resolve(base, "gcc")
     assert s["gcc"].gcc.num_corr == base.gcc.num_corr and s["gcc"].pseudo.k == base.pseudo.k
+    assert s["pseudo"] == s["gcc"].pseudo and dataclasses.asdict(s["eval"]) == tc.resolve(base, "eval")
     # pre-training and the GCC read the source's preprocessing, re-training the target's.
     assert s["pretrain"].preprocess.max_range == 80.0 and s["gcc"].preprocess == s["pretrain"].preprocess
     assert s["adapt"].preprocess.max_range == 180.0

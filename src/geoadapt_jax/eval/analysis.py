@@ -75,18 +75,21 @@ class EvalProtocol:
             f"the top {sgv_top_k} by v^T M v / N.")
 
 
-def eval_protocol(target, e: dict) -> EvalProtocol:
+def eval_protocol(target, e) -> EvalProtocol:
     """The evaluation protocol of a labelled target.
 
     Args:
       target: a labelled dataset (``data.ScanDataset``): runs (``sequence``), ``splits``,
         ``timestamps``, ``positions()``.
-      e: the experiment's eval section with its defaults filled in (``train.config.resolve(config,
-        "eval")``): ``protocol``, ``radius``, ``t_pos``, ``t_neg``, ``time_window``.
+      e: the experiment's eval section with its defaults filled in (``train.config.EvalSection``,
+        or the mapping ``train.config.resolve(config, "eval")``): ``protocol``, ``radius``,
+        ``t_pos``, ``t_neg``, ``time_window``.
 
     Raises ValueError, before any work, when the target has nothing to evaluate: no query or
     no database cloud, or an inter-sequence protocol asked of a single run.
     """
+    if dataclasses.is_dataclass(e):
+        e = dataclasses.asdict(e)
     kind = e["protocol"]
     if kind not in ("auto", "inter_sequence", "intra_sequence"):
         raise ValueError(f"eval.protocol must be 'auto', 'inter_sequence' or 'intra_sequence', got {kind!r}")

@@ -37,6 +37,7 @@ from typing import Any, Optional
 __all__ = [
     "DEFAULTS",
     "AdaptSection",
+    "EvalSection",
     "AdaptStageConfig",
     "GCCStageConfig",
     "GCCTrainSection",
@@ -301,8 +302,40 @@ class AdaptSection(TripletSchedule):
     log_every: int
 
 
+@dataclasses.dataclass(frozen=True)
+class EvalSection:
+    """The "eval" section: the protocol ("auto", "inter_sequence", "intra_sequence"), its
+    radius, t_pos / t_neg and time window (None: the dataset's, else 30 s), and the baselines
+    (SGV re-ranking of the top ``sgv_top_k`` with its iterations and feature normalisation,
+    "channels" or "none"; ScanContext and its range)."""
+
+    protocol: str
+    radius: float
+    t_pos: float
+    t_neg: float
+    time_window: Optional[float]
+    sgv: bool
+    sgv_top_k: int
+    sgv_num_iters: int
+    sgv_normalize: Optional[str]
+    scancontext: bool
+    scancontext_max_range: float
+
+    def __post_init__(self):
+        if self.protocol not in ("auto", "inter_sequence", "intra_sequence"):
+            raise ValueError(f"eval.protocol must be 'auto', 'inter_sequence' or 'intra_sequence', got {self.protocol!r}")
+        if self.sgv_normalize not in ("channels", "none", None):
+            raise ValueError(f"eval.sgv_normalize must be 'channels' or 'none', got {self.sgv_normalize!r}")
+        bad = [n for n in ("radius", "t_pos", "t_neg", "sgv_top_k", "sgv_num_iters", "scancontext_max_range")
+               if not float(getattr(self, n)) > 0]
+        if bad or (self.time_window is not None and float(self.time_window) < 0):
+            raise ValueError(f"eval: {', '.join(bad) or 'time_window'} must be positive, got "
+                             f"{ {n: getattr(self, n) for n in bad or ['time_window']} }")
+
+
 SECTION_TYPES: dict[str, type] = {
     "pretrain": PretrainSection, "gcc": GCCTrainSection, "pseudo": PseudoSection, "adapt": AdaptSection,
+    "eval": EvalSection,
 }
 if any([f.name for f in dataclasses.fields(cls)] != list(DEFAULTS[name]) for name, cls in SECTION_TYPES.items()):
     raise AssertionError("train.config: a typed section does not list exactly its DEFAULTS fields, in order")
@@ -396,10 +429,12 @@ def adapt_stage_config(config, domain: str = "target") -> AdaptStageConfig:
 
 
 def stage_configs(config) -> dict:
-    """{"pretrain", "gcc", "adapt"}: each train stage's typed config from one experiment config
-    (pre-training and the GCC read the source's preprocessing, re-training the target's)."""
+    """{"pretrain", "gcc", "adapt", "pseudo", "eval"}: each stage's typed config from one
+    experiment config (pre-training and the GCC read the source's preprocessing, re-training the
+    target's; pseudo-labelling reads the "pseudo" section, evaluation the "eval" section)."""
     return {"pretrain": pretrain_stage_config(config), "gcc": gcc_stage_config(config),
-            "adapt": adapt_stage_config(config)}
+            "adapt": adapt_stage_config(config), "pseudo": typed_section(config, "pseudo"),
+            "eval": typed_section(config, "eval")}
 
 
 def _rendered(v):

@@ -323,11 +323,16 @@ def test_generator_is_deterministic_and_records_the_changes(tmp_path, tiny_senso
     assert "revisits" not in json.loads((c / "meta.json").read_text())
 
 
-# Generator version 1's datasets (recorded with its code): 2 runs x 5 scans, seed 3, 150 m route,
-# the tiny noise-free VLP-16 of conftest and capacity 256. Digest = sha256 of the JSON
-# {relative path: sha256 of the file} with sorted keys.
-V1_DATASETS = {"forest": ("f7ce340d83a49317", "1eaf8714be5d44f703e7bc625556d3e5207d8bd25d3c0cd6690b443db728b4fd"),
-               "urban": ("d95f1cbe01551cf8", "39226c91c8975c6c5178be11dd1981b7128d5a90beb2ef30ea157c9b0dd67fe6")}
+# Generator version 1's datasets, recorded with its own code (the commit before version 2):
+# 2 runs x 5 scans, seed 3, 150 m route, the tiny noise-free VLP-16 of conftest and capacity
+# 256. Digest = sha256 of the JSON {relative path: sha256 of the file} with sorted keys. The
+# forest's bytes differ between the two CPU models of the machines this suite has run on (their
+# vectorised float kernels round differently), so
+# each one's digest is listed; on each, the version-1 code and revisit_changes="v1" write the
+# same bytes. The urban bytes agree on both.
+V1_DATASETS = {"forest": ("f7ce340d83a49317", {"1eaf8714be5d44f703e7bc625556d3e5207d8bd25d3c0cd6690b443db728b4fd",
+                                               "48026eabd18847ec3e01eb19efe62c17be695efb3d074759d7c90f099b44ab89"}),
+               "urban": ("d95f1cbe01551cf8", {"39226c91c8975c6c5178be11dd1981b7128d5a90beb2ef30ea157c9b0dd67fe6"})}
 
 
 @pytest.mark.parametrize("world", ["forest", "urban"])
@@ -338,7 +343,7 @@ def test_v1_writes_version_1_byte_for_byte(tmp_path, tiny_sensor, tiny_config, w
              for p in sorted(root.rglob("*")) if p.is_file()}
     meta = json.loads((root / "meta.json").read_text())
     assert meta["params_hash"] == V1_DATASETS[world][0] and meta["generator_version"] == 1
-    assert hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest() == V1_DATASETS[world][1]
+    assert hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest() in V1_DATASETS[world][1]
 
 
 def test_demo_folders_of_version_1_stay_complete_and_the_new_default_says_what_to_do(tmp_path):
