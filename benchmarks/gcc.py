@@ -27,7 +27,7 @@ N (points per cloud = correspondences per pair) and power-iteration count, on on
   RSS growth over the run.
   The reuse table (`--tables reuse`) times what a user of the library writes against the internal
   path, on the same query and 50 candidates, interleaved:
-  * internal: `gcc.candidate_set_profiles` (the pipeline's per-query call; profiles + scores);
+  * internal: `batched.candidate_set_profiles` (the pipeline's per-query call; profiles + scores);
   * reuse example: docs/gcc.md's `rerank` (section "Reuse"), executed from the Markdown as
     written: top-k retrieval by a global descriptor, gather, `gcc.verify`, SGV re-ranking;
   * primitives: docs/gcc.md's `sgv_one` (`match_features` -> `select_correspondences` ->
@@ -83,7 +83,7 @@ from jax import lax
 
 from benchmarks import _internals, harness
 from geoadapt_jax import gcc, testing
-from geoadapt_jax.gcc import batched
+from geoadapt_jax.gcc import batched, core
 
 DOCS_GCC = harness.ROOT / "docs" / "gcc.md"
 MODULE = "benchmarks.gcc"
@@ -207,7 +207,7 @@ def reuse_rows(sizes, iters, p, rounds=3, budget_s=1.0):
         cands = {"xyz": dx[None], "feat": df[None], "mask": dm[None]}
         for it in iters:
             cfg = gcc.GCCConfig(num_corr=n, num_iters=it)
-            f_int = jax.jit(gcc.candidate_set_profiles, static_argnames="config")
+            f_int = jax.jit(batched.candidate_set_profiles, static_argnames="config")
             f_reuse = ns["rerank"]
             f_prim = jax.jit(jax.vmap(functools.partial(ns["sgv_one"], config=cfg), in_axes=(None, None, None, 0, 0, 0)))
             methods = {
@@ -338,9 +338,9 @@ def throughput(args):
                 row["query_vs_torch"] = t_t / t_q
             # Eigenvector step alone: ours vs numpy eigh on the same matrices.
             k = p if n <= 512 else (8 if n <= 1024 else 2)
-            mats = jax.jit(jax.vmap(lambda a, b: gcc.consistency_matrix(a, b, cfg.d_thr)))(jba["xyz"][:k], jbb["xyz"][:k])
+            mats = jax.jit(jax.vmap(lambda a, b: core.consistency_matrix(a, b, cfg.d_thr)))(jba["xyz"][:k], jbb["xyz"][:k])
             mats.block_until_ready()
-            ev = jax.jit(jax.vmap(lambda m: gcc.leading_eigenvector(m, it)))
+            ev = jax.jit(jax.vmap(lambda m: core.leading_eigenvector(m, it)))
             t_ev = harness.timeit(lambda: ev(mats).block_until_ready(), 3 if n <= 1024 else 1, budget)
             mats_np = np.asarray(mats)
             t_eigh = harness.timeit(lambda: [np.linalg.eigh(m) for m in mats_np], 1, budget)

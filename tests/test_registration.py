@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from geoadapt_jax import gcc, registration as reg
+from geoadapt_jax.gcc import core
 
 
 def _oracle_kabsch(src, dst, w):
@@ -139,7 +140,7 @@ def test_estimate_relative_transform_with_exact_features():
     np.testing.assert_allclose(np.asarray(t), t_true, atol=1e-3)
     assert 90 <= int(k) <= n
     # Control: plain (unweighted) Kabsch on the same correspondences is far off.
-    idx, valid, _ = gcc.match_features(feat_a, feat_b)
+    idx, valid, _ = core.match_features(feat_a, feat_b)
     t_plain = np.asarray(reg.weighted_kabsch(xyz_b[np.asarray(idx)], xyz_a, np.ones(n, np.float32)))
     assert np.abs(t_plain - t_true).max() > 0.1
 

@@ -1,5 +1,5 @@
 """SpectralGV's feature normalisation: each channel of each cloud L2-normalised over the cloud's
-valid points before nearest-neighbour matching (gcc.match_features(normalize="channels"), the
+valid points before nearest-neighbour matching (core.match_features(normalize="channels"), the
 default of the "+ SGV" re-ranking in eval.rerank).
 
 Oracles: numpy float64 normalisation, brute-force nearest neighbours over every valid pair and a
@@ -13,13 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geoadapt_jax import gcc
 from geoadapt_jax.eval import rerank
+from geoadapt_jax.gcc import core
 from geoadapt_jax.gcc.core import normalize_channels
 
 
 # One compilation per option set and shape; the tests read the jitted matcher.
-_match = jax.jit(gcc.match_features, static_argnames=("mutual", "block_size", "normalize"))
+_match = jax.jit(core.match_features, static_argnames=("mutual", "block_size", "normalize"))
 
 
 # ------------------------------------------------------------------------------------ oracles
@@ -204,7 +204,7 @@ def test_rerank_default_and_bad_options():
     assert DEFAULTS["eval"]["sgv_normalize"] == "channels" and DEFAULTS["eval"]["sgv_num_iters"] == 5
     f = np.ones((4, 3), np.float32)
     with pytest.raises(ValueError, match=r"normalize must be one of \(None, 'channels'\), got 'rows'"):
-        gcc.match_features(f, f, normalize="rows")
+        core.match_features(f, f, normalize="rows")
     x = np.zeros((1, 4, 3), np.float32)
     with pytest.raises(ValueError, match=r"'channels', 'none' or None, got 'l2'"):
         rerank.pair_sgv_scores(x, f[None], np.ones((1, 4), bool), x, f[None], np.ones((1, 4), bool), normalize="l2")

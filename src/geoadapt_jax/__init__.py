@@ -16,8 +16,9 @@ _SUBMODULES = (
 _API = {
     "read_kitti_bin": "io", "read_mulran_bin": "io", "read_nclt_bin": "io", "read_pcd": "io",
     "read_kitti_poses": "io", "read_mulran_poses": "io", "read_wild_places_poses": "io", "read_nclt_poses": "io",
-    "match_features": "gcc", "consistency_matrix": "gcc", "leading_eigenvector": "gcc", "inlier_profile": "gcc",
-    "init_gcc": "gcc", "pair_likelihood": "gcc", "score_pairs": "gcc", "sgv_score": "gcc", "GCCConfig": "gcc",
+    "match_features": "gcc.core", "consistency_matrix": "gcc.core", "leading_eigenvector": "gcc.core",
+    "inlier_profile": "gcc.core", "sgv_score": "gcc.core",
+    "init_gcc": "gcc", "pair_likelihood": "gcc", "score_pairs": "gcc", "GCCConfig": "gcc",
     "recall_at_n": "eval", "ModelConfig": "models", "init_model": "models", "embed": "models",
     "run_experiment": "pipeline", "load_bundle": "checkpoints", "LoopClosureIndex": "index",
 }

@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geoadapt_jax.gcc import GCCConfig, consistency_matrix, pair_correspondences
+from geoadapt_jax.gcc import GCCConfig, pair_correspondences
+from geoadapt_jax.gcc.core import consistency_matrix
 
 __all__ = [
     "RegistrationConfig",

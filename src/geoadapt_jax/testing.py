@@ -111,7 +111,7 @@ def chunked_vmap_reference(fn, args, chunk_size):
 
 def pair_profiles_reference(batch_a, batch_b, config: GCCConfig, tuning: GCCTuning | None = None,
                             with_score: bool = False):
-    """`gcc.pair_profiles` (with_score: `batched.pair_profiles_and_scores`) as the chunked vmap
+    """`batched.pair_profiles` (with_score: `batched.pair_profiles_and_scores`) as the chunked vmap
     of `classifier.pair_profile(_and_score)` (the reference route of `pair_correspondences`)."""
     pa, na = batch_a["mask"].shape
     nb = batch_b["mask"].shape[1]

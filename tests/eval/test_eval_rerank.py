@@ -81,7 +81,7 @@ def test_pair_scores_jit_matches_eager_and_no_recompile():
 def test_pair_scores_with_num_corr_equal_the_reference_composition():
     # With num_corr set the scores take the GCC's fast dense route; the oracle is the direct
     # composition match_features -> select_correspondences("first") -> sgv_score per pair.
-    from geoadapt_jax import gcc
+    from geoadapt_jax.gcc import core
 
     rng = np.random.default_rng(2)
     p, n, c, k = 5, 40, 6, 24
@@ -95,8 +95,8 @@ def test_pair_scores_with_num_corr_equal_the_reference_composition():
     got = np.asarray(rerank.pair_sgv_scores(xq, fq, mq, xc, fc, mc, d_thr=1.0, num_iters=5, num_corr=k))
     want = []
     for i in range(p):
-        idx, valid, _ = gcc.match_features(fq[i], fc[i], mq[i], mc[i], normalize="channels")
-        ra, rb, cm = gcc.select_correspondences(idx, valid, k)
-        want.append(float(gcc.sgv_score(xq[i][np.asarray(ra)], xc[i][np.asarray(rb)], cm, 1.0, 5)))
+        idx, valid, _ = core.match_features(fq[i], fc[i], mq[i], mc[i], normalize="channels")
+        ra, rb, cm = core.select_correspondences(idx, valid, k)
+        want.append(float(core.sgv_score(xq[i][np.asarray(ra)], xc[i][np.asarray(rb)], cm, 1.0, 5)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     assert min(got[0::2]) > 3 * max(got[1::2])  # the noisy copies beat the random clouds

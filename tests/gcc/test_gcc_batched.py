@@ -9,7 +9,7 @@ import pytest
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from geoadapt_jax import gcc, testing
-from geoadapt_jax.gcc import batched
+from geoadapt_jax.gcc import batched, core
 
 
 def _batches(rng, p, n, c=8):
@@ -108,7 +108,7 @@ def test_sgv_scores_match_per_pair():
     ba, bb = _batches(rng, 6, 32)
     mask = ba["mask"] & bb["mask"]
     got = np.asarray(jax.jit(lambda a, b, m: batched.sgv_scores(a, b, m, 1.0, 5, chunk_size=4))(ba["xyz"], bb["xyz"], mask))
-    want = [float(gcc.sgv_score(ba["xyz"][i], bb["xyz"][i], mask[i], 1.0, 5)) for i in range(6)]
+    want = [float(core.sgv_score(ba["xyz"][i], bb["xyz"][i], mask[i], 1.0, 5)) for i in range(6)]
     np.testing.assert_allclose(got, want, rtol=1e-5)
     assert got[0] > 3 * got[1]  # pair 0 is half inliers, pair 1 has no geometry
 

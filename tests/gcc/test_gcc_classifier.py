@@ -181,8 +181,8 @@ def test_host_tuning_keys_of_older_sections_are_accepted_and_routed():
     # Bundles and config.json files written before GCCTuning carry these keys in their GCC section.
     old = {"num_corr": 64, "hidden": [16], "chunk_size": 8, "block_size": 32, "memory_budget_mb": 64}
     assert gcc.from_config(old) == gcc.GCCConfig(num_corr=64, hidden=(16,))
-    assert gcc.tuning_from_config(old) == gcc.GCCTuning(chunk_size=8, block_size=32, memory_budget_mb=64)
-    assert gcc.tuning_from_config(None) == gcc.GCCTuning()
+    assert classifier.tuning_from_config(old) == gcc.GCCTuning(chunk_size=8, block_size=32, memory_budget_mb=64)
+    assert classifier.tuning_from_config(None) == gcc.GCCTuning()
     # Control: a key that is neither still fails.
     with pytest.raises(ValueError, match="unknown keys"):
         gcc.from_config({"num_corr": 64, "chunk": 8})

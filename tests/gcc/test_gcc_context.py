@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc
-from geoadapt_jax.gcc import batched, classifier
+from geoadapt_jax.gcc import batched, classifier, core
 from geoadapt_jax import pseudo_labels as pl
 
 CFG = gcc.GCCConfig(num_corr=40, d_thr=1.0, num_iters=10)
@@ -56,19 +56,19 @@ def test_context_features_match_numpy_median_with_padding():
     valid = np.ones((3, 7), bool)
     valid[1, 5:] = False  # even count of valid candidates: mean of the middle two
     valid[2, 2:] = False
-    got = np.asarray(gcc.context_features(prof, score, valid))
+    got = np.asarray(classifier.context_features(prof, score, valid))
     np.testing.assert_allclose(got, _np_context(prof, score, valid), rtol=1e-5, atol=1e-5)
     # Padding slots hold garbage: the valid rows' features do not move.
     prof2, score2 = prof.copy(), score.copy()
     prof2[~valid] = 1e3
     score2[~valid] = 0.9
-    got2 = np.asarray(gcc.context_features(prof2, score2, valid))
+    got2 = np.asarray(classifier.context_features(prof2, score2, valid))
     np.testing.assert_allclose(got2[valid], got[valid], rtol=1e-6, atol=1e-6)
     # Control: without the mask, the garbage does move them.
-    got3 = np.asarray(gcc.context_features(prof2, score2))
+    got3 = np.asarray(classifier.context_features(prof2, score2))
     assert np.abs(got3[valid] - got[valid]).max() > 1e-2
     with pytest.raises(ValueError, match=r"\[A, K, N\]"):
-        gcc.context_features(prof[0], score[0])
+        classifier.context_features(prof[0], score[0])
 
 
 def test_context_features_cancel_a_shift_shared_by_the_anchor():
@@ -79,8 +79,8 @@ def test_context_features_cancel_a_shift_shared_by_the_anchor():
     n = CFG.num_corr
     prof = rng.uniform(size=(2, 6, n)).astype(np.float32)
     score = rng.uniform(0.05, 0.5, size=(2, 6)).astype(np.float32)
-    before = np.asarray(gcc.context_features(prof, score))
-    after = np.asarray(gcc.context_features(prof - 0.1, score * 0.5))
+    before = np.asarray(classifier.context_features(prof, score))
+    after = np.asarray(classifier.context_features(prof - 0.1, score * 0.5))
     rel = np.r_[n:2 * n, 2 * n + 1]
     absolute = np.r_[0:n, 2 * n]
     np.testing.assert_allclose(after[..., rel], before[..., rel], atol=5e-3)
@@ -95,12 +95,12 @@ def test_profiles_and_scores_equal_one_pair_functions():
     b = {"xyz": jnp.asarray(xyz[[2, 1, 4, 0, 3, 5]]), "feat": jnp.asarray(feat[[2, 1, 4, 0, 3, 5]]),
          "mask": jnp.asarray(mask[[2, 1, 4, 0, 3, 5]])}
     prof, cm, score = jax.jit(batched.pair_profiles_and_scores, static_argnums=2)(a, b, CFG)
-    want_prof, _ = gcc.pair_profiles(a, b, CFG)
+    want_prof, _ = batched.pair_profiles(a, b, CFG)
     np.testing.assert_allclose(np.asarray(prof), np.asarray(want_prof), rtol=1e-4, atol=1e-5)
     for i in range(6):
-        idx, valid, d2 = gcc.match_features(a["feat"][i], b["feat"][i], a["mask"][i], b["mask"][i])
-        ra, rb, m = gcc.select_correspondences(idx, valid, CFG.num_corr)
-        want = gcc.sgv_score(a["xyz"][i][ra], b["xyz"][i][rb], m, CFG.d_thr, CFG.num_iters)
+        idx, valid, d2 = core.match_features(a["feat"][i], b["feat"][i], a["mask"][i], b["mask"][i])
+        ra, rb, m = core.select_correspondences(idx, valid, CFG.num_corr)
+        want = core.sgv_score(a["xyz"][i][ra], b["xyz"][i][rb], m, CFG.d_thr, CFG.num_iters)
         np.testing.assert_allclose(float(score[i]), float(want), rtol=1e-5)
         _, _, ref = classifier.pair_profile_and_score(a["xyz"][i], a["feat"][i], a["mask"][i], b["xyz"][i], b["feat"][i],
                                                b["mask"][i], CFG)
@@ -130,7 +130,7 @@ def test_a_pair_alone_has_no_context():
     rng = np.random.default_rng(4)
     xyz, feat, mask = _clouds(rng, 2)
     params = gcc.init_gcc(jax.random.key(0), CTX)
-    assert params["dense_0"]["kernel"].shape[0] == 2 * CTX.num_corr + 2 == gcc.input_width(CTX)
+    assert params["dense_0"]["kernel"].shape[0] == 2 * CTX.num_corr + 2 == classifier.input_width(CTX)
     batch = {"xyz": xyz, "feat": feat, "mask": mask}
     with pytest.raises(ValueError, match="score_candidate_sets"):
         gcc.score_pairs(params, batch, batch, CTX)
@@ -173,8 +173,8 @@ def test_context_gcc_trained_on_one_scale_transfers_to_another():
     src = np.where(true, rng.uniform(0.25, 0.4, (a, k)), rng.uniform(0.08, 0.15, (a, k)))
     tgt = 0.5 * np.where(true, rng.uniform(0.25, 0.4, (a, k)), rng.uniform(0.08, 0.15, (a, k)))
     prof = np.zeros((a, k, 1), np.float32)
-    rel_src = np.asarray(gcc.context_features(prof, src.astype(np.float32)))[..., -1]  # log s - median
-    rel_tgt = np.asarray(gcc.context_features(prof, tgt.astype(np.float32)))[..., -1]
+    rel_src = np.asarray(classifier.context_features(prof, src.astype(np.float32)))[..., -1]  # log s - median
+    rel_tgt = np.asarray(classifier.context_features(prof, tgt.astype(np.float32)))[..., -1]
     thr_rel = 0.5 * (rel_src[true].min() + rel_src[~true].max())
     thr_raw = 0.5 * (src[true].min() + src[~true].max())
     assert np.all((rel_tgt > thr_rel) == true)

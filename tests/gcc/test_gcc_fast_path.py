@@ -58,7 +58,7 @@ def test_fast_matches_reference(cfg, tuning, na, nb):
     want = np.asarray(_ref(params, ba, bb, config=cfg, tuning=tuning))
     got = np.asarray(_fast(params, ba, bb, config=cfg, tuning=tuning))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
-    pf, mf = gcc.pair_profiles(ba, bb, cfg, tuning)
+    pf, mf = batched.pair_profiles(ba, bb, cfg, tuning)
     pr, mr = testing.pair_profiles_reference(ba, bb, cfg, tuning)
     np.testing.assert_array_equal(np.asarray(mf), np.asarray(mr))
     np.testing.assert_allclose(np.asarray(pf), np.asarray(pr), rtol=1e-5, atol=1e-6)
@@ -162,7 +162,7 @@ def test_fast_matching_breaks_ties_like_match_features():
     fb[2] = fa[5]   # ... duplicated at a lower index
     mb = np.ones(20, bool)
     mb[2] = False   # masked: never matched, so 12 must win
-    want, _, _ = gcc.match_features(fa, fb, None, mb)
+    want, _, _ = core.match_features(fa, fb, None, mb)
     fbz = np.where(mb[:, None], fb, 0.0).astype(np.float32)
     got = jax.jit(testing.nearest_in_b)(fa, fbz, mb)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
@@ -209,7 +209,7 @@ def test_candidate_sets_share_the_anchor_exactly(cfg, na, nb):
         mb[1] = False  # anchor 0's second candidate: no valid point
         bb = dict(bb, mask=jnp.asarray(mb))
         cands = {k: v.reshape((a_n, k_n) + v.shape[1:]) for k, v in bb.items()}  # anchor 2 fully masked (_batches)
-        prof, score = jax.jit(gcc.candidate_set_profiles, static_argnums=2)(ba, cands, cfg)
+        prof, score = jax.jit(batched.candidate_set_profiles, static_argnums=2)(ba, cands, cfg)
         rep = {k: jnp.repeat(v, k_n, axis=0) for k, v in ba.items()}
         want_prof, want_cm, want_score = jax.jit(batched.pair_profiles_and_scores, static_argnums=2)(rep, bb, cfg)
         np.testing.assert_allclose(np.asarray(prof).reshape(a_n * k_n, -1), np.asarray(want_prof), rtol=1e-5, atol=1e-6)
@@ -218,7 +218,7 @@ def test_candidate_sets_share_the_anchor_exactly(cfg, na, nb):
         assert not np.any(np.asarray(prof)[0, 1]) and not np.any(np.asarray(prof)[2])
         # Control: candidates swapped between anchors give other profiles (the anchor matters).
         swapped = {k: v[::-1] for k, v in cands.items()}
-        other, _ = gcc.candidate_set_profiles(ba, swapped, cfg)
+        other, _ = batched.candidate_set_profiles(ba, swapped, cfg)
         assert np.abs(np.asarray(other)[0] - np.asarray(prof)[0]).max() > 1e-2
 
 

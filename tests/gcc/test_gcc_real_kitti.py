@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc, io
+from geoadapt_jax.gcc import core
 
 POSITIVES = [(94, 95), (198, 199)]
 NEGATIVES = [(0, 94), (0, 198), (94, 198), (0, 199), (0, 30), (95, 198), (94, 199)]
@@ -49,9 +50,9 @@ def fpfh_clouds(real_data):
 
 @jax.jit
 def _sgv_from_features(xa, fa, xb, fb):
-    idx, valid, _ = gcc.match_features(fa, fb)
-    ra, rb, cm = gcc.select_correspondences(idx, valid, xa.shape[0])
-    return gcc.sgv_score(xa[ra], xb[rb], cm, 1.2, 10)
+    idx, valid, _ = core.match_features(fa, fb)
+    ra, rb, cm = core.select_correspondences(idx, valid, xa.shape[0])
+    return core.sgv_score(xa[ra], xb[rb], cm, 1.2, 10)
 
 
 @pytest.mark.real_data
@@ -94,9 +95,9 @@ def test_ground_truth_correspondences_are_consistent(fpfh_clouds):
 
 @jax.jit
 def _gt_stats(xa, xb, cm):
-    m = gcc.consistency_matrix(xa, xb, 1.2, cm)
-    prof = gcc.inlier_profile(gcc.leading_eigenvector(m, 10, cm), cm)
-    return gcc.sgv_score(xa, xb, cm, 1.2, 10), prof[jnp.sum(cm) // 2]
+    m = core.consistency_matrix(xa, xb, 1.2, cm)
+    prof = core.inlier_profile(core.leading_eigenvector(m, 10, cm), cm)
+    return core.sgv_score(xa, xb, cm, 1.2, 10), prof[jnp.sum(cm) // 2]
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc, registration
-from geoadapt_jax.gcc import classifier
+from geoadapt_jax.gcc import classifier, core
 from geoadapt_jax.gcc import verification as verify_lib
 
 CFG = gcc.GCCConfig(num_corr=24, d_thr=1.0, num_iters=7)
@@ -114,9 +114,9 @@ def test_without_params_scores_only_and_same_scores():
 def _primitives(qx, qf, qm, cx, cf, cm, cfg, block_size=None):
     """The composition of the one-pair primitives, vmapped over candidates (the research path)."""
     def one(xb, fb, mb):
-        idx, valid, d2 = gcc.match_features(qf, fb, qm, mb, mutual=cfg.mutual)
-        ra, rb, cmask = gcc.select_correspondences(idx, valid, cfg.num_corr, dist2=d2, method=cfg.selection)
-        return gcc.sgv_score(jnp.asarray(qx)[ra], xb[rb], cmask, cfg.d_thr, cfg.num_iters, block_size=block_size)
+        idx, valid, d2 = core.match_features(qf, fb, qm, mb, mutual=cfg.mutual)
+        ra, rb, cmask = core.select_correspondences(idx, valid, cfg.num_corr, dist2=d2, method=cfg.selection)
+        return core.sgv_score(jnp.asarray(qx)[ra], xb[rb], cmask, cfg.d_thr, cfg.num_iters, block_size=block_size)
 
     return jax.jit(jax.vmap(one))(jnp.asarray(cx), jnp.asarray(cf), jnp.asarray(cm))
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from geoadapt_jax import gcc
+from geoadapt_jax.gcc import classifier
 from geoadapt_jax.data import ScanDataset
 from geoadapt_jax.models import ModelConfig, init_model
 from geoadapt_jax.train import gcc_stage
@@ -91,7 +92,7 @@ def test_train_step_learns_separable_profiles():
         losses.append(float(loss))
     assert losses[-1] < 0.1 * losses[0]
     assert int(state.step) == 60
-    beta = jax.nn.sigmoid(gcc.gcc_logit(state.params, x, cfg))
+    beta = jax.nn.sigmoid(classifier.gcc_logit(state.params, x, cfg))
     assert gcc_stage.pair_metrics(np.asarray(beta), y)["accuracy"] == 1.0
 
 

@@ -10,7 +10,7 @@ fused into the score; candidates below rank k keep their places. Used for the
 ``source_only_sgv`` and ``geoadapt_sgv`` methods.
 
 The numerics are ``gcc.pair_correspondences`` (with ``num_corr``: the GCC's fast route) or
-``gcc.match_features``, ``gcc.select_correspondences`` and ``gcc.sgv_score``;
+``gcc.core.match_features``, ``gcc.core.select_correspondences`` and ``gcc.core.sgv_score``;
 this module only gathers pairs on the host, scores them in fixed-size jitted chunks (the last
 padded, so one compilation) and re-sorts.
 """
@@ -31,25 +31,25 @@ __all__ = ["RerankResult", "pair_sgv_scores", "sgv_rerank"]
 
 def _one_pair(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr, num_iters, num_corr, block_size, normalize):
     from geoadapt_jax import gcc
-    from geoadapt_jax.gcc.core import normalize_channels
+    from geoadapt_jax.gcc import core
 
     if normalize == "channels":
         # Per cloud, before any matching (what match_features(normalize="channels") does), so
         # the fast route below matches the same normalised features.
-        feat_q = normalize_channels(feat_q, mask_q)
-        feat_c = normalize_channels(feat_c, mask_c)
+        feat_q = core.normalize_channels(feat_q, mask_q)
+        feat_c = core.normalize_channels(feat_c, mask_c)
     if num_corr is not None and block_size is None:
         # The GCC's fast dense route (only the first num_corr rows of the query are matched);
-        # its score equals gcc.sgv_score on the same correspondences.
+        # its score equals core.sgv_score on the same correspondences.
         cfg = gcc.GCCConfig(num_corr=int(num_corr), d_thr=float(d_thr), num_iters=int(num_iters), sort=False, scale=False)
         return gcc.pair_correspondences(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, cfg, fast=True).score
-    matched = gcc.match_features(feat_q, feat_c, mask_q, mask_c)
+    matched = core.match_features(feat_q, feat_c, mask_q, mask_c)
     idx, valid = matched[0], matched[1]
     if num_corr is None:
         rows_a, rows_b, corr_mask = jnp.arange(idx.shape[0]), idx, valid
     else:
-        rows_a, rows_b, corr_mask = gcc.select_correspondences(idx, valid, num_corr)
-    return gcc.sgv_score(xyz_q[rows_a], xyz_c[rows_b], corr_mask, d_thr, num_iters, block_size=block_size)
+        rows_a, rows_b, corr_mask = core.select_correspondences(idx, valid, num_corr)
+    return core.sgv_score(xyz_q[rows_a], xyz_c[rows_b], corr_mask, d_thr, num_iters, block_size=block_size)
 
 
 def _check_normalize(normalize):
@@ -73,7 +73,7 @@ def pair_sgv_scores(xyz_q, feat_q, mask_q, xyz_c, feat_c, mask_c, *, d_thr: floa
       d_thr: metres (SGV 0.4 at 0.1 m voxels; scale with the voxel size).
       num_iters: power-iteration steps (SGV 5).
       num_corr: keep at most this many correspondences (None: all N rows of the query).
-      block_size: matrix-free row blocks for large N (see gcc.sgv_score).
+      block_size: matrix-free row blocks for large N (see gcc.core.sgv_score).
       normalize: "channels" (SpectralGV: each channel of each cloud divided by its L2 norm over
         the cloud's valid points before matching; ``gcc.core.normalize_channels``) or
         "none" / None (features as given).

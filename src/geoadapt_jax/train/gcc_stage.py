@@ -5,7 +5,7 @@ leading eigenvector, the sorted and scaled profile) is a fixed function of each 
 So the stage
   1. mines balanced positive (<= 3 m) and negative (> 20 m) pairs from the source poses,
   2. preprocesses and embeds every cloud it needs once (`models.embed(...)["local"]`),
-  3. computes every pair's profile once (`gcc.pair_profiles`, chunked),
+  3. computes every pair's profile once (`gcc.batched.pair_profiles`, chunked),
   4. trains only the MLP on those profiles with binary cross-entropy from logits,
 which is exactly equivalent to training end to end and makes the epochs nearly free.
 
@@ -13,7 +13,7 @@ With GCCConfig.context = "anchor" the pairs are instead each anchor's top-K retr
 candidates (K = `candidates`, by default the pseudo-labelling K), as the target's candidates
 will be: positive within pos_radius, negative beyond `context_neg_radius` (3 m: a confident
 positive must be a revisit, not merely an overlapping scan), the rest left out; the MLP reads
-`gcc.context_features` of each anchor's candidate set.
+`gcc.classifier.context_features` of each anchor's candidate set.
 
 Held-out pairs (anchors drawn aside before training) give the validation numbers in
 workdir/gcc_val.json. The MLP trains on the shared loop (train.loop.run_epochs) with its own
@@ -36,6 +36,7 @@ import numpy as np
 import optax
 
 from geoadapt_jax import atomic, gcc, host, losses
+from geoadapt_jax.gcc import batched, classifier
 from geoadapt_jax.train.config import DEFAULTS, check_preprocess, gcc_model_config_of, gcc_stage_config, resolve
 from geoadapt_jax.train.loop import EPOCH_NUMBERED, run_epochs
 from geoadapt_jax.train.state import TrainState, create_train_state
@@ -57,7 +58,7 @@ def make_gcc_train_step(tx: optax.GradientTransformation, gcc_cfg: gcc.GCCConfig
     argument is donated."""
 
     def loss_fn(params, profiles, labels, valid):
-        logits = gcc.gcc_logit(params, profiles, gcc_cfg)
+        logits = classifier.gcc_logit(params, profiles, gcc_cfg)
         return losses.binary_cross_entropy(logits, labels, valid)
 
     def step(state: TrainState, profiles, labels, valid):
@@ -121,7 +122,7 @@ def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk, sets=False):
     """Outputs of jitted fn(batch_a, batch_b, gcc_cfg) over rows pairs [P, 2] (positions into the
     cloud arrays) in fixed-size calls (the last padded: one compiled shape), concatenated.
     sets=True: pairs is [A, 1 + K], an anchor and its K candidates per row, and batch_b is the
-    candidates' [A, K, ...] (for `gcc.candidate_set_profiles`)."""
+    candidates' [A, K, ...] (for `gcc.batched.candidate_set_profiles`)."""
     def call(_, rows):
         a, b = rows[:, 0], (rows[:, 1:] if sets else rows[:, 1])
         return tuple(fn({"xyz": xyz[a], "feat": local[a], "mask": mask[a]},
@@ -133,7 +134,7 @@ def _pair_calls(fn, xyz, mask, local, pairs, gcc_cfg, chunk, sets=False):
 
 def _profiles(xyz, mask, local, pairs, gcc_cfg, chunk):
     """Profiles [P, K] of rows pairs [P, 2]."""
-    out = _pair_calls(jax.jit(gcc.pair_profiles, static_argnums=(2,)), xyz, mask, local, pairs, gcc_cfg, chunk)
+    out = _pair_calls(jax.jit(batched.pair_profiles, static_argnums=(2,)), xyz, mask, local, pairs, gcc_cfg, chunk)
     return out[0] if out else np.zeros((0, gcc_cfg.num_corr), np.float32)
 
 
@@ -171,7 +172,7 @@ def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
 
     k = int(min(k, len(ds) - 1))
     if len(anchors) == 0 or k < 1:
-        return np.zeros((0, gcc.input_width(gcc_cfg)), np.float32), np.zeros((0,), np.int64), np.zeros((0,), bool)
+        return np.zeros((0, classifier.input_width(gcc_cfg)), np.float32), np.zeros((0,), np.int64), np.zeros((0,), bool)
     glob = embed_clouds(model_params, model_cfg, ds, np.arange(len(ds)), pre_cfg, batch_size=int(t["embed_batch"]),
                         seed=int(t["seed"]), with_local=False, keep_clouds=False)["global"]
     idx, _ = pl.retrieve_topk(glob, k=k)
@@ -182,9 +183,9 @@ def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
     where[needed] = np.arange(needed.size)
     # Whole anchors per call (about profile_chunk pairs), so each anchor's share is done once.
     rows = np.concatenate([where[anchors][:, None], where[cand]], axis=1)  # [A, 1 + K]
-    fn = jax.jit(gcc.candidate_set_profiles, static_argnums=(2,))
+    fn = jax.jit(batched.candidate_set_profiles, static_argnums=(2,))
     prof, score = _pair_calls(fn, xyz, mask, local, rows, gcc_cfg, max(1, int(t["profile_chunk"]) // k), sets=True)
-    feats = np.asarray(gcc.context_features(prof, score))
+    feats = np.asarray(classifier.context_features(prof, score))
     pos = np.asarray(ds.positions(), np.float64)
     dist = np.linalg.norm(pos[np.repeat(anchors, k)] - pos[cand.ravel()], axis=-1)
     labels = (dist <= float(t["pos_radius"])).astype(np.int64)
@@ -321,7 +322,7 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
 
 def _validation(params, gcc_cfg, pseudo, train_prof, val_prof, train_rows, val_rows, k, timings) -> dict:
     """gcc_val.json: pair_metrics of the trained MLP on the training and held-out rows."""
-    beta_of = jax.jit(lambda p, x: jax.nn.sigmoid(gcc.gcc_logit(p, x, gcc_cfg)))
+    beta_of = jax.jit(lambda p, x: jax.nn.sigmoid(classifier.gcc_logit(p, x, gcc_cfg)))
     return {
         "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], pseudo.alpha_pos,
                               pseudo.alpha_neg),
