@@ -42,8 +42,8 @@ import time
 import jax
 import numpy as np
 
-from benchmarks import _internals, harness
-from geoadapt_jax import ops
+from benchmarks import harness
+from geoadapt_jax import ops, testing
 
 MODULE = "benchmarks.data"
 REAL = harness.ROOT.parent / "shared" / "data" / "real"
@@ -54,7 +54,7 @@ RAW_CAPACITY = 131072  # >= every KITTI scan (~125k points)
 # ------------------------------------------------------------------------------------------ voxel-pad
 @functools.partial(jax.jit, static_argnames=("capacity", "reduce"))
 def _jax_pipeline(key, xyz, mask, voxel_size, capacity, reduce):
-    v, vm = _internals.voxel_downsample(xyz, mask, voxel_size, reduce=reduce)
+    v, vm = testing.voxel_downsample(xyz, mask, voxel_size, reduce=reduce)
     return ops.sample_or_pad(key, v, vm, capacity)
 
 

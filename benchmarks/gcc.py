@@ -17,7 +17,7 @@ N (points per cloud = correspondences per pair) and power-iteration count, on on
   * jax per query: `score_candidate_sets` on the same query and candidates, which does the
     query's share of the work once (its kept rows, pairwise lengths; one matching product).
   * ref: the plain chunked vmap of the one-pair functions (the former `score_pairs`,
-    `_internals.score_pairs_reference`); same inputs, beta difference reported.
+    `testing.score_pairs_reference`); same inputs, beta difference reported.
   * torch: an SGV-style batched formulation in PyTorch (CPU): matching by mm + argmin, lengths by
     broadcast norms, power iteration with bmm, same sort/scale/MLP; chunked to ~1 GiB. Skipped
     with a message when torch is absent (optional `bench` extra).
@@ -81,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from benchmarks import _internals, harness
+from benchmarks import harness
 from geoadapt_jax import gcc, testing
 from geoadapt_jax.gcc import batched, core
 
@@ -308,7 +308,7 @@ def throughput(args):
             temp = f.lower(params, jba, jbb, config=cfg).compile().memory_analysis().temp_size_in_bytes
             budget = 3.0 if n <= 1024 else 0.0
             reps = 3 if n <= 1024 else 1
-            f_ref = jax.jit(_internals.score_pairs_reference, static_argnames="config")
+            f_ref = jax.jit(testing.score_pairs_reference, static_argnames="config")
             got = np.asarray(f(params, jba, jbb, config=cfg))
             want = np.asarray(f_ref(params, jba, jbb, config=cfg))
             # Interleave fast and reference timings so both see the same machine load.
@@ -402,15 +402,15 @@ def floor_steps(n, it, k=50, torch=None, rounds=4):
     # Matched coordinates as the route computes them (first num_corr rows of the query).
     xa = jba["xyz"][0]
     fa = jba["feat"][0]
-    rhs = _internals.match_rhs(fa[:n])
-    lhs = jax.vmap(_internals.match_lhs)(jbb["feat"], jbb["mask"])  # [k, N, C+1]
-    rows_b = jax.jit(lambda l: jax.vmap(lambda li: _internals.first_argmin_rows(li @ rhs.T))(l))(lhs)
-    len_a = _internals.pair_lengths(xa.T)
+    rhs = testing.match_rhs(fa[:n])
+    lhs = jax.vmap(testing.match_lhs)(jbb["feat"], jbb["mask"])  # [k, N, C+1]
+    rows_b = jax.jit(lambda l: jax.vmap(lambda li: testing.first_argmin_rows(li @ rhs.T))(l))(lhs)
+    len_a = testing.pairwise_lengths(xa.T)
     cb = jax.vmap(lambda x, r: x.T[:, r])(jbb["xyz"], rows_b)  # [k, 3, N]
     inv = 1.0 / (cfg.d_thr * cfg.d_thr)
 
     def build(c):
-        diff = len_a - _internals.pair_lengths(c)
+        diff = len_a - testing.pairwise_lengths(c)
         return jnp.maximum(0.0, 1.0 - diff * diff * inv)
 
     build_j = jax.jit(jax.vmap(build))
@@ -422,7 +422,7 @@ def floor_steps(n, it, k=50, torch=None, rounds=4):
     def pi(m):
         def body(_, v):
             w = (m @ v[:, None])[:, 0] * ones
-            return w / (_internals.safe_norm(w) + _internals.power_eps())
+            return w / (testing.safe_norm(w) + testing.POWER_EPS)
 
         return lax.fori_loop(0, it, body, ones)
 
@@ -437,7 +437,7 @@ def floor_steps(n, it, k=50, torch=None, rounds=4):
     fns[f"power iteration ({it} products + normalise)"] = (lambda: pi_j(block).block_until_ready(), chunk)
     fns[f"  of which the {it} bare products"] = (lambda: bare_j(block).block_until_ready(), chunk)
 
-    step = max(1, _internals.match_bytes() // (4 * n * n))
+    step = max(1, testing.kernel_sizes()[1] // (4 * n * n))
 
     def product(l):
         return (l.reshape(-1, l.shape[-1]) @ rhs.T).reshape(l.shape[0], n, n)
@@ -448,9 +448,9 @@ def floor_steps(n, it, k=50, torch=None, rounds=4):
             s = jnp.minimum(lax.slice_in_dim(s, 0, None, 2, 1), lax.slice_in_dim(s, 1, None, 2, 1))
         return s[:, 0]
 
-    prod_j = jax.jit(lambda l: _internals.chunked(lambda x: jnp.sum(product(x), axis=(1, 2)), (l,), step))
-    vmin_j = jax.jit(lambda l: _internals.chunked(tournament_free_min, (l,), step))
-    match_j = jax.jit(lambda l: _internals.chunked(lambda x: _internals.first_argmin_rows(product(x), axis=1), (l,), step))
+    prod_j = jax.jit(lambda l: testing.chunked(lambda x: jnp.sum(product(x), axis=(1, 2)), (l,), step))
+    vmin_j = jax.jit(lambda l: testing.chunked(tournament_free_min, (l,), step))
+    match_j = jax.jit(lambda l: testing.chunked(lambda x: testing.first_argmin_rows(product(x), axis=1), (l,), step))
     fns["matching product (+ a sum)"] = (lambda: prod_j(lhs).block_until_ready(), k)
     fns["matching product + min over b (no index)"] = (lambda: vmin_j(lhs).block_until_ready(), k)
     fns["matching product + first-index argmin"] = (lambda: match_j(lhs).block_until_ready(), k)
@@ -502,10 +502,10 @@ def per_query_rates(rounds: int, n: int = 256, iters: int = 10) -> dict:
     cands = {f: jnp.asarray(v[None]) for f, v in bb.items()}
     cfg = gcc.GCCConfig(num_corr=n, num_iters=iters)
     params = gcc.init_gcc(jax.random.key(0), cfg)
-    current = _internals.argmin_block(), _internals.match_bytes()
+    current = testing.kernel_sizes()
     fns, outs = {}, {}
     for name, (block, step) in {"current": current, "previous": (1, 4 << 20)}.items():
-        with _internals.matching(block, step):  # read when the call is traced
+        with testing.kernel_settings(argmin_block=block, match_bytes=step):  # read when the call is traced
             fns[name] = jax.jit(lambda p, q, c: gcc.score_candidate_sets(p, q, c, cfg))
             outs[name] = np.asarray(fns[name](params, query, cands))
 
@@ -559,7 +559,7 @@ def candidate_sets(args):
                             for name, f in fns.items()}, args.repeats, warm=False)
     pairs = a_n * k
     lines = [f"{a_n} anchors x {k} candidates, {n} points, num_corr {args.num_corr}, context=anchor, "
-             f"matching step {_internals.match_bytes() >> 20} MiB", "| route | s per call | pairs/s |", "|---|---|---|"]
+             f"matching step {testing.kernel_sizes()[1] >> 20} MiB", "| route | s per call | pairs/s |", "|---|---|---|"]
     for name in fns:
         lines.append(f"| {name} | {best[name]:.3f} | {pairs / best[name]:.0f} |")
     lines.append(f"shared / repeated: {best['repeated anchor'] / best['shared anchor']:.2f}x; "

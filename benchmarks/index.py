@@ -7,12 +7,12 @@ included), before and after the false-closure guards.
 Model: ModelConfig.demo() (1024 points, 16-d local features, 256-d descriptor), randomly
 initialised (latency does not depend on the weights); GCC: GCCConfig() defaults (256
 correspondences). The index is filled to each size with copies of encoded random clouds
-(`_internals.index_append`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
+(`LoopClosureIndex.add_encoded_rows`; encoding 5k scans would only measure `add` 5k times). Baseline, same run: brute-force
 L2 retrieval of the top-k without verification (numpy), to show what verification costs.
 
 Three settings of the same index, measured on the same stored scans:
   previous path: as "before", with the verification the index ran before the guards (the direct
-          vmap of the one-pair GCC functions, `_internals.verify_reference`);
+          vmap of the one-pair GCC functions, `testing.verify_candidates_reference`);
   before: `GuardConfig.off()`, no ICP (beta alone decides, what the index did before the guards),
           on the GCC's shared-query fast path (`gcc.verify`) the index uses now;
   after:  `GuardConfig()` (every guard on) with ICP, and the measuring floor at 0 so that every
@@ -32,12 +32,13 @@ import contextlib
 import jax
 import numpy as np
 
-from benchmarks import _internals, harness
+from benchmarks import harness
 
 from geoadapt_jax.checkpoints import Bundle
 from geoadapt_jax.data import PreprocessConfig
 from geoadapt_jax.gcc import GCCConfig, init_gcc
 from geoadapt_jax import index as index_lib
+from geoadapt_jax import testing
 from geoadapt_jax.index import GuardConfig, LoopClosure, LoopClosureIndex, decide
 from geoadapt_jax.models import ModelConfig, init_model
 
@@ -55,7 +56,7 @@ def _ms(fn, reps):
 
 @contextlib.contextmanager
 def _previous_path():
-    ref = jax.jit(_internals.verify_reference, static_argnames=("gcc_cfg", "reg_cfg"))
+    ref = jax.jit(testing.verify_candidates_reference, static_argnames=("gcc_cfg", "reg_cfg"))
     fast = index_lib.measure_candidates
     index_lib.measure_candidates = lambda *a, gcc_cfg, reg_cfg: ref(*a, gcc_cfg=gcc_cfg, reg_cfg=reg_cfg)
     try:
@@ -99,11 +100,11 @@ def latency(args):
                       np.repeat(e[1][None], k, 0), np.repeat(e[2][None], k, 0), np.repeat(e[3][None], k, 0),
                       np.arange(len(before), len(before) + k, dtype=np.float64))
             for idx in (previous, before, after):
-                _internals.index_append(idx, *arrays)
+                idx.add_encoded_rows(*arrays)
         q = scans[0]
         encode_ms = _ms(lambda: before.encode(q, 0), args.queries)
         desc = enc[0][0]
-        l2_ms = _ms(lambda: _internals.index_retrieve(before, desc, None, args.top_k), args.queries * 10)
+        l2_ms = _ms(lambda: before.retrieve(desc, None, args.top_k), args.queries * 10)
         recs = _records(size, args.top_k, rng)
         odo = after.odometry
         odo = odo._replace(ok=np.ones_like(odo.ok))
@@ -121,8 +122,8 @@ def latency(args):
             t_next = float(idx.timestamps[-1]) + 0.1  # the same for every call: each drops its row again
 
             def add_once():
-                _internals.index_store_encoded(idx, e1, t_next)
-                _internals.index_drop_last(idx)
+                idx.add_encoded(e1, t_next)
+                testing.forget_last_row(idx)
 
             add_ms = _ms(add_once, args.queries)
             g = idx.guards

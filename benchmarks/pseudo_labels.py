@@ -84,6 +84,7 @@ overhead (or not) of the sharded code path, not a real speed-up.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import pathlib
@@ -91,7 +92,7 @@ import time
 
 import numpy as np
 
-from benchmarks import _internals, harness
+from benchmarks import harness
 
 MODULE = "benchmarks.pseudo_labels"
 MODELS = {"demo": ("synthetic_urban_to_forest", None), "real": ("mulran_to_wild", "karawatha")}
@@ -154,22 +155,28 @@ def _sorted_median(x, valid):
     return jnp.where(n > 0, 0.5 * (take(jnp.maximum((n - 1) // 2, 0)) + take(jnp.maximum(n // 2, 0))), 0.0)
 
 
-def _use_previous_settings():
+@contextlib.contextmanager
+def _previous_settings():
     """The GCC as it ran before this benchmark: the matching's tournament over all rows in 4 MiB
     steps and the context's median by a full sort (the same numbers, computed the old way)."""
-    _internals.set_matching(argmin_block=1, match_bytes=4 << 20)
-    _internals.use_context_median(_sorted_median)
+    from geoadapt_jax import testing
+
+    with testing.kernel_settings(argmin_block=1, match_bytes=4 << 20), testing.context_median(_sorted_median):
+        yield
 
 
 def run_size(model: str, s: int, k: int, real_anchors: int, previous: bool = False) -> dict:
     """One (model, S) measurement in this process -> dict of seconds, pairs/s and peak RSS."""
+    with _previous_settings() if previous else contextlib.nullcontext():
+        return _measure_size(model, s, k, real_anchors, previous)
+
+
+def _measure_size(model: str, s: int, k: int, real_anchors: int, previous: bool) -> dict:
     import jax
 
     from geoadapt_jax import gcc
     from geoadapt_jax import pseudo_labels as pl
 
-    if previous:
-        _use_previous_settings()
     n, c, d, gcc_cfg, pseudo = _experiment(model)
     params = gcc.init_gcc(jax.random.key(0), gcc_cfg)
     t0 = time.perf_counter()

@@ -10,7 +10,7 @@ throughput: train-step and forward throughput (clouds/s) and peak memory of the 
 cloud size. Each (implementation, point count) runs in its own process so that its peak resident
 memory (ru_maxrss) is its own; XLA's compiled temp-buffer size is reported too. The baseline row
 is the first point count with the reference neighbour ops (the first kNN and FPS
-implementations, swapped in for the whole model: `_internals.use_reference_neighbour_ops`);
+implementations, swapped in for the whole model: `testing.reference_neighbour_ops`);
 every other row gives its throughput as a ratio to it, measured in the same run.
 
 profile: where the pre-training step's time goes at 4,096 points (batch 8 tuples = 24 clouds),
@@ -32,13 +32,14 @@ memory bound of this CPU, or neither (many small, dependent operations).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import time
 
 import numpy as np
 
-from benchmarks import _internals, harness
+from benchmarks import harness
 
 MODULE = "benchmarks.train"
 
@@ -144,11 +145,16 @@ def report(results) -> str:
 # ------------------------------------------------------------------------------------------ throughput
 def throughput_setting(points: int, tuples: int, steps: int, impl: str) -> dict:
     """One (implementation, point count) in this process: train and forward clouds/s, compile time, memory."""
+    from geoadapt_jax import testing
+
+    with testing.reference_neighbour_ops() if impl == "reference" else contextlib.nullcontext():
+        return _measure_setting(points, tuples, steps, impl)
+
+
+def _measure_setting(points: int, tuples: int, steps: int, impl: str) -> dict:
     import jax
     import optax
 
-    if impl == "reference":
-        _internals.use_reference_neighbour_ops()
     from geoadapt_jax.models import ModelConfig, embed, init_model
     from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step
 

@@ -227,3 +227,119 @@ def test_every_import_follows_the_documented_layers():
     table = _layer_table(DOC.read_text())
     assert len(table) > 20
     assert _layer_violations(_package_imports(SRC, "geoadapt_jax"), table) == []
+
+
+
+# ------------------------------------------------------------------------------ benchmarks
+BENCH = SRC.parent / "benchmarks"
+
+
+def _private_defs(tree: ast.AST) -> set[str]:
+    """Private names a module defines: functions, classes and methods, assigned names, and
+    attributes assigned on ``self`` / ``cls``."""
+    out = set()
+    for n in ast.walk(tree):
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out.add(n.name)
+            continue
+        if isinstance(n, ast.Assign):
+            targets = n.targets
+        elif isinstance(n, (ast.AnnAssign, ast.AugAssign)):
+            targets = [n.target]
+        else:
+            continue
+        for t in targets:
+            for e in [t] + (list(t.elts) if isinstance(t, (ast.Tuple, ast.List)) else []):
+                if isinstance(e, ast.Name):
+                    out.add(e.id)
+                elif isinstance(e, ast.Attribute) and isinstance(e.value, ast.Name) and e.value.id in ("self", "cls"):
+                    out.add(e.attr)
+    return {x for x in out if _private(x)}
+
+
+def _outside_private_uses(src: pathlib.Path, package: str, files: list[pathlib.Path]) -> list[str]:
+    """'file:line what' for each private name of ``package`` (a tree under ``src``) that code
+    outside it imports or uses: ``from package... import _x``; an import of a private module;
+    ``m._x`` or ``m.sub._x`` where ``m`` names a module of the package; and ``obj._x`` where
+    the package defines ``_x`` (a method or attribute of its objects) and the files do not."""
+    mods = set(_modules(src))
+    trees = {p: ast.parse(p.read_text(), str(p)) for p in files}
+    defined = set().union(*(_private_defs(ast.parse(p.read_text(), str(p))) for p in sorted(src.rglob("*.py"))))
+    own = set().union(set(), *(_private_defs(t) for t in trees.values()))
+    found = []
+    for p, tree in trees.items():
+        aliases: dict[str, str] = {}  # local name -> the module of the package it names
+        for n in ast.walk(tree):
+            if isinstance(n, ast.ImportFrom) and n.level == 0 and _inside(n.module or "", package):
+                if _private_module(n.module):
+                    found.append(f"{p.name}:{n.lineno} import from {n.module}")
+                for a in n.names:
+                    full = f"{n.module}.{a.name}"
+                    if _private(a.name):
+                        found.append(f"{p.name}:{n.lineno} import {full}")
+                    elif full in mods:
+                        aliases[a.asname or a.name] = full
+            elif isinstance(n, ast.Import):
+                for a in n.names:
+                    if _inside(a.name, package):
+                        if _private_module(a.name):
+                            found.append(f"{p.name}:{n.lineno} import {a.name}")
+                        if a.asname:
+                            aliases[a.asname] = a.name
+                        else:
+                            aliases[a.name.split(".")[0]] = a.name.split(".")[0]
+
+        def module_of(node):
+            if isinstance(node, ast.Name):
+                return aliases.get(node.id)
+            if isinstance(node, ast.Attribute):
+                base = module_of(node.value)
+                return f"{base}.{node.attr}" if base and f"{base}.{node.attr}" in mods else None
+            return None
+
+        for n in ast.walk(tree):
+            if isinstance(n, ast.Attribute) and _private(n.attr):
+                owner = module_of(n.value)
+                if owner is not None:
+                    found.append(f"{p.name}:{n.lineno} {owner}.{n.attr}")
+                elif n.attr in defined and n.attr not in own:
+                    found.append(f"{p.name}:{n.lineno} .{n.attr}")
+    return sorted(set(found))
+
+
+def test_outside_check_catches_each_kind_of_private_use(tmp_path):
+    src = tmp_path / "src"
+    (src / "pkg" / "sub").mkdir(parents=True)
+    (src / "pkg" / "__init__.py").write_text("")
+    (src / "pkg" / "a.py").write_text(
+        "_LIMIT = 3\n\ndef _helper():\n    return 1\n\nclass Store:\n    def __init__(self):\n"
+        "        self._rows = []\n\n    def _append(self, x):\n        self._rows.append(x)\n\n"
+        "    def append(self, x):\n        self._append(x)\n")
+    (src / "pkg" / "sub" / "__init__.py").write_text("")
+    (src / "pkg" / "sub" / "_kern.py").write_text("def g():\n    return 1\n")
+    bench = tmp_path / "bench"
+    bench.mkdir()
+    (bench / "bad.py").write_text(
+        "import pkg.a\nimport pkg.a as pa\nfrom pkg import a\nfrom pkg.a import _helper, Store\n"
+        "from pkg.sub import _kern\nfrom pkg.sub._kern import g\nimport pkg.sub._kern\n\n"
+        "s = Store()\ns._append(1)\ns._rows.clear()\na._LIMIT\npa._helper()\npkg.a._LIMIT\n")
+    (bench / "good.py").write_text(
+        "import collections\nfrom pkg import a\nfrom pkg.a import Store\n\n"
+        "def _local():\n    return collections.namedtuple('P', 'x')(1)._replace(x=2)\n\n"
+        "class Mine:\n    def __init__(self):\n        self._rows = 0\n\n"
+        "s = Store()\ns.append(1)\n_local()\nMine()._rows\n")
+    got = _outside_private_uses(src, "pkg", [bench / "bad.py", bench / "good.py"])
+    assert got == sorted([
+        "bad.py:4 import pkg.a._helper", "bad.py:5 import pkg.sub._kern", "bad.py:6 import from pkg.sub._kern",
+        "bad.py:7 import pkg.sub._kern", "bad.py:10 ._append", "bad.py:12 pkg.a._LIMIT", "bad.py:13 pkg.a._helper",
+        "bad.py:14 pkg.a._LIMIT",
+    ]), got
+    # bad.py:11 `s._rows` is not caught above only because good.py defines a `_rows` of its own
+    assert "bad.py:11 ._rows" in _outside_private_uses(src, "pkg", [bench / "bad.py"])
+
+
+def test_benchmarks_use_no_private_name_of_the_library():
+    files = sorted(BENCH.glob("*.py"))
+    assert len(files) > 5 and not (BENCH / "_internals.py").exists()
+    bad = _outside_private_uses(SRC, "geoadapt_jax", files)
+    assert bad == [], "\n".join(bad)

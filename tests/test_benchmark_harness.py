@@ -1,6 +1,7 @@
 """benchmarks/harness.py: the table writer keeps the text around its markers, one process per
-setting returns the child's JSON, the interleaved timer; and the rules of benchmarks/: private
-names only in benchmarks/_internals.py, no sys.path edits, every topic with a --smoke run."""
+setting returns the child's JSON, the interleaved timer; and the rules of benchmarks/: no private
+attribute of another module (tests/test_architecture.py checks the library's private names
+precisely), no sys.path edits, every topic with a --smoke run."""
 
 import ast
 import importlib
@@ -93,30 +94,36 @@ def test_timers_and_memory():
 
 
 def _sources():
-    return sorted(p for p in BENCH.glob("*.py") if p.name != "_internals.py")
+    return sorted(BENCH.glob("*.py"))
 
 
-def test_only_internals_touches_private_names():
+def _private_attributes(name: str, text: str) -> list[str]:
     allowed = {"_replace", "_asdict", "_fields"}  # NamedTuple's public API
     found = []
-    for path in _sources():
-        tree = ast.parse(path.read_text(encoding="utf-8"))
-        local = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
-                own = isinstance(node.value, ast.Name) and node.value.id == "self"
-                if node.attr not in allowed and node.attr not in local and not own:
-                    found.append(f"{path.name}:{node.lineno} .{node.attr}")
-            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("geoadapt_jax"):
-                found += [f"{path.name}:{node.lineno} import {a.name}" for a in node.names if a.name.startswith("_")]
+    tree = ast.parse(text)
+    local = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+            own = isinstance(node.value, ast.Name) and node.value.id == "self"
+            if node.attr not in allowed and node.attr not in local and not own:
+                found.append(f"{name}:{node.lineno} .{node.attr}")
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("geoadapt_jax"):
+            found += [f"{name}:{node.lineno} import {a.name}" for a in node.names if a.name.startswith("_")]
+    return found
+
+
+def test_no_private_attribute_of_another_module():
+    found = [x for path in _sources() for x in _private_attributes(path.name, path.read_text(encoding="utf-8"))]
     assert not found, found
-    # control: the check does see the private names of _internals.py
-    tree = ast.parse((BENCH / "_internals.py").read_text(encoding="utf-8"))
-    assert any(isinstance(n, ast.Attribute) and n.attr == "_knn" for n in ast.walk(tree))
+    # control: a made-up benchmark that swaps a kernel by hand and imports a private helper
+    bad = "from geoadapt_jax.ops import neighbors\nfrom geoadapt_jax.ops.voxel import _voxel_downsample\n" \
+          "neighbors._knn = neighbors._knn_reference_jit\nodo = odo._replace(ok=1)\n"
+    assert sorted(_private_attributes("bad.py", bad)) == ["bad.py:2 import _voxel_downsample", "bad.py:3 ._knn",
+                                                          "bad.py:3 ._knn_reference_jit"]
 
 
 def test_no_sys_path_edits_in_benchmarks():
-    offenders = [p.name for p in _sources() + [BENCH / "_internals.py"] if "sys.path" in p.read_text(encoding="utf-8")]
+    offenders = [p.name for p in _sources() if "sys.path" in p.read_text(encoding="utf-8")]
     assert not offenders
 
 

@@ -55,7 +55,7 @@ def test_time_window_and_retrieval_order_match_brute_force(filled):
     # Every stored scan lies within 30 s of t = 5: nothing may be returned.
     assert idx.query(scans[8], timestamp=5.0) == []
     desc, _, _, _ = idx.encode(scans[8], 99)
-    ids, l2 = idx._retrieve(desc, 36.5, 8)  # scans at t <= 6 are at least 30.5 s away; 7 is not
+    ids, l2 = idx.retrieve(desc, 36.5, 8)  # scans at t <= 6 are at least 30.5 s away; 7 is not
     brute = np.linalg.norm(idx.descriptors - desc[None], axis=1)
     eligible = np.flatnonzero(np.abs(idx.timestamps - 36.5) >= 30.0)
     assert set(ids.tolist()) == set(eligible.tolist()) and 7 not in ids
@@ -91,10 +91,48 @@ def test_growable_storage_and_bytes_per_scan(bundle_dir):
     # descriptor, cloud, features, mask, timestamp, odometry step (4x4 float64), its flag, fitness and RMSE
     assert idx.bytes_per_scan == 4 * d + n * (12 + 4 * c + 1) + 8 + 128 + 1 + 16
     k = 5
-    rows = idx._append(np.arange(k * d, dtype=np.float32).reshape(k, d), np.zeros((k, n, 3), np.float32),
-                       np.zeros((k, n, c), np.float32), np.ones((k, n), bool), np.arange(k))
+    rows = idx.add_encoded_rows(np.arange(k * d, dtype=np.float32).reshape(k, d), np.zeros((k, n, 3), np.float32),
+                                np.zeros((k, n, c), np.float32), np.ones((k, n), bool), np.arange(k))
     assert rows.tolist() == list(range(k)) and idx._store.capacity == 8
     np.testing.assert_array_equal(idx.descriptors, np.arange(k * d, dtype=np.float32).reshape(k, d))
+
+
+def test_add_encoded_and_retrieve_are_add_and_its_retrieval(filled, scene, bundle_dir):
+    """add_encoded(encode(scan)) stores what add(scan) stores (odometry step included), retrieve
+    is the brute-force L2 order, and testing.forget_last_row takes a stored scan back out."""
+    _, scans = filled
+    kw = dict(time_window=30.0, top_k=8, beta_threshold=0.0, features="fpfh")
+    via_add = index_lib.LoopClosureIndex(load_bundle(bundle_dir), **kw)
+    via_enc = index_lib.LoopClosureIndex(load_bundle(bundle_dir), **kw)
+    times = scene["times"]
+    for s, t in zip(scans[:3], times[:3]):
+        i = via_add.add(s, t)
+        assert via_enc.add_encoded(via_enc.encode(s, len(via_enc)), t) == i
+    for a, b in [(via_add.descriptors, via_enc.descriptors), (via_add.timestamps, via_enc.timestamps),
+                 *zip(via_add.odometry, via_enc.odometry)]:
+        np.testing.assert_array_equal(a, b)
+    assert via_enc.odometry.ok[1:].all()  # the odometry step ran (the guards read it)
+    desc = via_enc.encode(scans[8], 99)[0]
+    ids, l2 = via_enc.retrieve(desc)
+    brute = np.linalg.norm(via_enc.descriptors - desc[None], axis=1)
+    assert ids.tolist() == np.argsort(brute, kind="stable").tolist() and ids.dtype == np.int64
+    np.testing.assert_allclose(l2, np.sort(brute), rtol=1e-5)
+    assert via_enc.retrieve(desc, k=1)[0].tolist() == ids[:1].tolist()
+    # Store a scan and take it out again: the index is as before and the id is reused.
+    before = (via_enc.descriptors, via_enc.timestamps, *via_enc.odometry)
+    enc = via_enc.encode(scans[3], len(via_enc))
+    assert via_enc.add_encoded(enc, times[3]) == 3 and len(via_enc) == 4
+    testing.forget_last_row(via_enc)
+    assert len(via_enc) == 3
+    for a, b in zip(before, (via_enc.descriptors, via_enc.timestamps, *via_enc.odometry)):
+        np.testing.assert_array_equal(a, b)
+    assert via_enc.add_encoded(enc, times[3]) == 3
+    # Refused while a record refers to the scan, and on an empty index.
+    via_enc._records.append(index_lib.LoopClosure(3, 0, times[3], times[0], np.eye(4), 0.9, 0.3, 40, 1.0))
+    with pytest.raises(ValueError, match="records refer"):
+        testing.forget_last_row(via_enc)
+    with pytest.raises(ValueError, match="stores no scan"):
+        testing.forget_last_row(index_lib.LoopClosureIndex(load_bundle(bundle_dir), **kw))
 
 
 def test_save_load_round_trip(filled, scene, tmp_path):

@@ -710,26 +710,63 @@ class LoopClosureIndex:
         fit, rmse = alignment_quality(t, prev_xyz, prev_mask, xyz, mask, self.icp_max_dist)
         return t, bool(fit >= g.odom_min_fitness), np.array([fit, rmse])
 
-    def _append(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None, odom_q=None) -> np.ndarray:
-        """Store already-encoded rows ([k, D], [k, N, 3], [k, N, C], [k, N], [k]; optional odometry
-        [k, 4, 4], [k] bool and [k, 2] quality, else unchained); returns ids."""
+    def add_encoded_rows(self, desc, xyz, feat, mask, timestamps, odom=None, odom_ok=None, odom_q=None) -> np.ndarray:
+        """Store k already-encoded scans as given, with no odometry step; returns their ids [k] int64.
+
+        Args:
+          desc: [k, D] float32 global descriptors; xyz: [k, N, 3] float32 metres; feat:
+            [k, N, C] float32 local features; mask: [k, N] bool (the layout `encode` returns,
+            stacked); timestamps: [k] seconds.
+          odom, odom_ok, odom_q: optional odometry of each row to its predecessor, [k, 4, 4]
+            float64, [k] bool (chained) and [k, 2] (fitness, RMSE); default: unchained.
+        """
         return self._store.append(desc, xyz, feat, mask, np.asarray(timestamps, np.float64), odom, odom_ok, odom_q)
 
-    def _store_encoded(self, enc, timestamp: float) -> int:
+    def add_encoded(self, enc, timestamp: float) -> int:
+        """Store one scan already encoded by `encode`, ``enc = (desc [D], xyz [N, 3], feat [N, C],
+        mask [N])``, at ``timestamp`` seconds; returns its id. As `add` after its encoding: with
+        a guard that reads the odometry, the scan is first registered to the last stored one."""
         desc, xyz, feat, mask = enc
         if self.guards.needs_odometry:
             odom, ok, q = self._odometry_step(xyz, mask, timestamp)
         else:
             odom, ok, q = np.eye(4), False, np.full(2, np.nan)
-        return int(self._append(desc[None], xyz[None], feat[None], mask[None], [float(timestamp)], odom[None], [ok],
-                                q[None])[0])
+        return int(self.add_encoded_rows(desc[None], xyz[None], feat[None], mask[None], [float(timestamp)], odom[None],
+                                         [ok], q[None])[0])
 
     def add(self, scan, timestamp: float) -> int:
         """Preprocess, embed and store one scan ([n, 3|4] float, sensor frame); returns its id."""
-        return self._store_encoded(self.encode(scan, len(self)), timestamp)
+        return self.add_encoded(self.encode(scan, len(self)), timestamp)
+
+    def truncate(self, size: int) -> None:
+        """Forget the stored scans with ids >= ``size`` (the next `add` reuses the ids).
+
+        Refused while a record (from `add_and_query`) refers to one of them. For measurements
+        that store a scan and take it back out, so every run sees the same stored scans
+        (`testing.forget_last_row`)."""
+        size = int(size)
+        if not 0 <= size <= len(self):
+            raise ValueError(f"truncate: size must lie in [0, {len(self)}], got {size}")
+        used = [r for r in self._records if r.query_id >= size or r.candidate_id >= size]
+        if used:
+            raise ValueError(f"truncate: {len(used)} records refer to scans with ids >= {size} "
+                             f"(first: query {used[0].query_id}, candidate {used[0].candidate_id})")
+        self._store.size = size
 
     # ------------------------------------------------------------------ querying
-    def _retrieve(self, desc, timestamp, k):
+    def retrieve(self, desc, timestamp: float | None = None, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The brute-force L2 top-k of a global descriptor among the stored scans, unverified.
+
+        Args:
+          desc: [D] float32, a global descriptor (`encode(...)[0]`).
+          timestamp: seconds; stored scans within time_window of it are left out (None: none).
+          k: at most this many (default top_k).
+
+        Returns:
+          ids: [k'] int64 stored ids, nearest first (ties: lower id), k' = min(k, eligible scans).
+          l2: [k'] float32, their descriptor distances.
+        """
+        k = self.top_k if k is None else int(k)
         s = self._store
         n = s.size
         if n == 0:
@@ -748,7 +785,7 @@ class LoopClosureIndex:
         return order.astype(np.int64), d[order].astype(np.float32)
 
     def _query_encoded(self, desc, xyz, feat, mask, timestamp, k) -> list[Candidate]:
-        ids, l2 = self._retrieve(desc, timestamp, k)
+        ids, l2 = self.retrieve(desc, timestamp, k)
         if ids.size == 0:
             return []
         s = self._store
@@ -799,7 +836,7 @@ class LoopClosureIndex:
         """
         enc = self.encode(scan, len(self))
         cands = self._query_encoded(*enc, float(timestamp), self.top_k)
-        new_id = self._store_encoded(enc, float(timestamp))
+        new_id = self.add_encoded(enc, float(timestamp))
         self._records.extend(_record(new_id, float(timestamp), c) for c in cands)
         return new_id, cands
 
@@ -903,9 +940,9 @@ class LoopClosureIndex:
                 raise ValueError(f"{directory}: stored arrays ({z['xyz'].shape}, {z['feat'].shape}) do not fit the bundle "
                                  f"(N={bundle.model_cfg.num_points}, features {idx.features})")
             has_odom = "odom" in z.files
-            idx._append(z["desc"], z["xyz"], z["feat"], z["mask"], z["timestamps"],
-                        z["odom"] if has_odom else None, z["odom_ok"] if has_odom else None,
-                        z["odom_q"] if "odom_q" in z.files else None)
+            idx.add_encoded_rows(z["desc"], z["xyz"], z["feat"], z["mask"], z["timestamps"],
+                                 z["odom"] if has_odom else None, z["odom_ok"] if has_odom else None,
+                                 z["odom_q"] if "odom_q" in z.files else None)
             quality = z["closure_quality"] if "closure_quality" in z.files else np.full((len(z["closure_ids"]), 3), np.nan)
             for (q, c), (tq, tc), t, (b, sg, ni, l2), qual in zip(z["closure_ids"], z["closure_times"], z["closure_T"],
                                                                    z["closure_scores"], quality):

@@ -1,8 +1,9 @@
-"""Test oracles and references of the GCC, and the documented names benchmarks may use.
+"""Test oracles and references, and the documented names benchmarks may use.
 
 Nothing in the library calls this module: it holds what tests compare the fast routes against
 (the direct compositions of the one-pair functions) and gives the internals that tests and
 benchmarks measure stable, public names, so no caller has to reach into a private module.
+Benchmarks use only the public API and this module (tests/test_architecture.py checks that).
 
 References (slow, plain compositions; the same numbers as the fast routes within float32
 rounding, asserted by tests/gcc):
@@ -15,6 +16,11 @@ Kernels of the fast route (what the benchmarks time and the tests check against 
   first_argmin_rows, first_argmin_blocked, first_rows, nearest_in_b, match_lhs, match_rhs,
   pairwise_lengths, sort_desc_nonneg, chunked, safe_norm, masked_median, budget_chunk_size,
   auto_chunk_size, POWER_EPS, SQRT_EPS, kernel_settings (ARGMIN_BLOCK / MATCH_BYTES).
+The routes the benchmarks measure against (the two contexts restore the library's on exit):
+  reference_neighbour_ops   context: kNN, ball query and FPS by their first implementations
+  context_median            context: another masked median in the anchor context
+  voxel_downsample          `ops.voxel_downsample` with the choice of its in-jit reduction
+  forget_last_row           takes the last stored scan out of a `LoopClosureIndex` again
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from geoadapt_jax.gcc.batched import (  # noqa: F401  (re-exported under documen
 from geoadapt_jax.gcc.batched import lengths as pairwise_lengths  # noqa: F401
 from geoadapt_jax.gcc.classifier import GCCConfig, GCCTuning, masked_median  # noqa: F401
 from geoadapt_jax.gcc.core import POWER_EPS, SQRT_EPS, safe_norm  # noqa: F401
+from geoadapt_jax.ops import neighbors, sampling, voxel
 
 __all__ = [
     "POWER_EPS",
@@ -50,9 +57,11 @@ __all__ = [
     "budget_chunk_size",
     "chunked",
     "chunked_vmap_reference",
+    "context_median",
     "first_argmin_blocked",
     "first_argmin_rows",
     "first_rows",
+    "forget_last_row",
     "kernel_settings",
     "kernel_sizes",
     "masked_median",
@@ -61,10 +70,12 @@ __all__ = [
     "nearest_in_b",
     "pair_profiles_reference",
     "pairwise_lengths",
+    "reference_neighbour_ops",
     "safe_norm",
     "score_pairs_reference",
     "sort_desc_nonneg",
     "verify_candidates_reference",
+    "voxel_downsample",
 ]
 
 
@@ -85,6 +96,56 @@ def kernel_settings(argmin_block: int | None = None, match_bytes: int | None = N
         yield
     finally:
         batched.set_kernel_sizes(*saved)
+
+
+@contextlib.contextmanager
+def reference_neighbour_ops():
+    """Context in which `ops.knn`, `ops.ball_query` and `ops.farthest_point_sampling` (and so
+    the encoder) run their first implementations: the same neighbours and samples, ~30x (kNN)
+    and ~7x (FPS) slower under vmap on CPU. The fast kernels are back on exit.
+
+    Read when those functions are called, so inside a jit when it is traced: trace (call a
+    fresh jit) inside the context, and do not reuse that jit outside it.
+    """
+    old_knn = neighbors.set_reference_kernel(True)
+    old_fps = sampling.set_reference_kernel(True)
+    try:
+        yield
+    finally:
+        sampling.set_reference_kernel(old_fps)
+        neighbors.set_reference_kernel(old_knn)
+
+
+@contextlib.contextmanager
+def context_median(median_fn):
+    """Context in which the anchor context (`gcc.classifier.context_features`, so
+    `score_candidate_sets` with ``context="anchor"``) takes its medians with
+    ``median_fn(x [..., K], valid [..., K]) -> [...]`` instead of `masked_median`; restored on
+    exit. Read when a call is traced: trace (call a fresh jit) inside the context."""
+    old = classifier.set_context_median(median_fn)
+    try:
+        yield
+    finally:
+        classifier.set_context_median(old)
+
+
+def voxel_downsample(xyz, mask, voxel_size, reduce: str = "segment"):
+    """`ops.voxel_downsample` without its argument checks, with the in-jit reduction to use:
+    "segment" (the library's, a segment_sum over the sorted voxel runs) or "scan" (a segmented
+    associative scan, no scatter-add; the same voxels).
+
+    xyz: [N, 3] float, metres; mask: [N] bool; voxel_size: scalar > 0, metres (may be traced).
+    Returns (xyz_out [N, 3] centroids packed at the front, mask_out [N] bool).
+    """
+    return voxel.voxel_downsample_unchecked(xyz, mask, voxel_size, reduce=reduce)
+
+
+def forget_last_row(index) -> None:
+    """Takes the last stored scan out of a `LoopClosureIndex` again (`index.truncate(len - 1)`),
+    so a measurement of `add` leaves the stored scans as they were."""
+    if len(index) == 0:
+        raise ValueError("forget_last_row: the index stores no scan")
+    index.truncate(len(index) - 1)
 
 
 def chunked_vmap_reference(fn, args, chunk_size):

@@ -91,8 +91,8 @@ def test_voxel_reduce_variants_agree():
     out, m = ops.voxel_downsample(xyz, np.zeros(512, bool), 0.5)
     assert not np.asarray(m).any() and np.all(np.asarray(out) == 0)
     mask = rng.random(512) < 0.7
-    a = voxel_mod._voxel_downsample(jnp.asarray(xyz), jnp.asarray(mask), 1.0, reduce="scan")
-    b = voxel_mod._voxel_downsample(jnp.asarray(xyz), jnp.asarray(mask), 1.0, reduce="segment")
+    a = voxel_mod.voxel_downsample_unchecked(jnp.asarray(xyz), jnp.asarray(mask), 1.0, reduce="scan")
+    b = voxel_mod.voxel_downsample_unchecked(jnp.asarray(xyz), jnp.asarray(mask), 1.0, reduce="segment")
     np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-5)
 

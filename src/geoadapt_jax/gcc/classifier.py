@@ -316,6 +316,24 @@ def masked_median(x, valid):
     return jnp.where(n > 0, 0.5 * (take(lo) + take(hi)), 0.0)
 
 
+# The masked median `context_features` reads (replaced by `set_context_median`, e.g. by
+# testing.context_median for the benchmark of its previous route). Read when a call is traced.
+_context_median = masked_median
+
+
+def set_context_median(median_fn=None):
+    """Makes `context_features` take its per-anchor medians with ``median_fn(x [..., K],
+    valid [..., K]) -> [...]`` (None: `masked_median`, the default); returns the previous one.
+
+    Read when a call is traced, so trace (call a fresh jit) after setting it. For a scoped
+    replacement use `testing.context_median(median_fn)`.
+    """
+    global _context_median
+    old = _context_median
+    _context_median = masked_median if median_fn is None else median_fn
+    return old
+
+
 def context_features(profiles, scores, valid=None):
     """The anchor-context input of the MLP (GCCConfig.context = "anchor").
 
@@ -334,9 +352,9 @@ def context_features(profiles, scores, valid=None):
         raise ValueError(f"context_features: expected profiles [A, K, N] and scores [A, K], got "
                          f"{profiles.shape} and {scores.shape}")
     valid = jnp.ones(scores.shape, bool) if valid is None else jnp.asarray(valid, bool)
-    med_p = masked_median(jnp.swapaxes(profiles, 1, 2), valid[:, None, :])  # [A, N]
+    med_p = _context_median(jnp.swapaxes(profiles, 1, 2), valid[:, None, :])  # [A, N]
     ls = jnp.log(jnp.maximum(scores, 0.0) + _SCORE_EPS)
-    med_s = masked_median(ls, valid)  # [A]
+    med_s = _context_median(ls, valid)  # [A]
     return jnp.concatenate([profiles, profiles - med_p[:, None, :], ls[..., None], (ls - med_s[:, None])[..., None]],
                            axis=-1)
 

@@ -11,7 +11,9 @@ vectorises, instead of a reduction over a trailing axis of length 3), and everyt
 TopK kernel (see `_knn_block`): validity comes from the selected values (padded points carry
 the largest float) rather than from a gather of the mask. On the encoder's [256, 1024] query
 under a batch vmap this is ~30x faster than the first implementation, `_knn_reference` (see
-`python -m benchmarks.train throughput`).
+`python -m benchmarks.train throughput`). `set_reference_kernel(True)` makes `knn` and
+`ball_query` use that first implementation (same contract) until it is switched off again:
+the benchmark's baseline, reached through `testing.reference_neighbour_ops()`.
 """
 
 from __future__ import annotations
@@ -22,7 +24,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["knn", "ball_query"]
+__all__ = ["knn", "ball_query", "set_reference_kernel"]
+
+# True: `knn` and `ball_query` run the first implementation (`_knn_block_reference`). Read
+# when they are called, so inside a jit when that jit is traced.
+_USE_REFERENCE = False
 
 
 def _sq_dist(query, points):
@@ -94,6 +100,25 @@ def _knn_reference_jit(query, points, mask, k, query_chunk):
     return _chunked(_knn_block_reference, query, points, mask, k, query_chunk)
 
 
+def _knn_kernel(reference: bool):
+    return _knn_reference_jit if reference else _knn
+
+
+def set_reference_kernel(reference: bool) -> bool:
+    """Makes `knn` and `ball_query` run the first kNN implementation (True) or the fast one
+    (False, the default); returns the previous setting.
+
+    The two give the same neighbours (tests/ops); the first is ~30x slower under vmap on CPU and
+    is the benchmarks' baseline. Read when `knn` / `ball_query` are called, so a jitted caller
+    keeps the kernel it was traced with: trace (call a fresh jit) after switching. For a scoped
+    switch use `testing.reference_neighbour_ops()`.
+    """
+    global _USE_REFERENCE
+    old = _USE_REFERENCE
+    _USE_REFERENCE = bool(reference)
+    return old
+
+
 def _check(name, query, points, mask, k):
     if query.ndim != 2 or query.shape[-1] != 3:
         raise ValueError(f"{name}: query must be [Q, 3], got shape {query.shape}")
@@ -135,7 +160,7 @@ def knn(query, points, mask, k: int, *, query_chunk: int | None = None):
         repeat the nearest valid index (index 0, distance 0 if no point is valid).
     """
     query, points, mask = _prepare("knn", query, points, mask, k)
-    return _knn(query, points, mask, int(k), query_chunk)
+    return _knn_kernel(_USE_REFERENCE)(query, points, mask, int(k), query_chunk)
 
 
 def _knn_reference(query, points, mask, k: int, *, query_chunk: int | None = None):
@@ -151,9 +176,10 @@ def _ball_from_knn(idx, d2, valid, radius):
     return jnp.where(within, idx, idx[:, :1]), within
 
 
-@functools.partial(jax.jit, static_argnames=("k", "query_chunk"))
-def _ball_query(query, points, mask, radius, k, query_chunk):
-    return _ball_from_knn(*_knn(query, points, mask, k, query_chunk), radius)
+@functools.partial(jax.jit, static_argnames=("k", "query_chunk", "reference"))
+def _ball_query(query, points, mask, radius, k, query_chunk, reference=False):
+    # `reference` is static so that each kernel has its own compiled ball query.
+    return _ball_from_knn(*_knn_kernel(reference)(query, points, mask, k, query_chunk), radius)
 
 
 def ball_query(query, points, mask, radius, k: int, *, query_chunk: int | None = None):
@@ -174,4 +200,4 @@ def ball_query(query, points, mask, radius, k: int, *, query_chunk: int | None =
       valid: [Q, k] bool.
     """
     query, points, mask = _prepare("ball_query", query, points, mask, k)
-    return _ball_query(query, points, mask, radius, int(k), query_chunk)
+    return _ball_query(query, points, mask, radius, int(k), query_chunk, reference=_USE_REFERENCE)

@@ -8,7 +8,9 @@ elementwise passes and plain reductions over [N]: the distance update works on t
 coordinate planes, the argmax is a max followed by a min over the indices that reach it
 (XLA CPU's variadic argmax reduce is several times slower), the picked point is marked with a
 `where` against an iota rather than a scatter, and the chosen indices are the scan's stacked
-outputs rather than a carried [S] buffer updated in place.
+outputs rather than a carried [S] buffer updated in place. `set_reference_kernel(True)` makes
+`farthest_point_sampling` run the first implementation (same results, ~7x slower under vmap):
+the benchmark's baseline, reached through `testing.reference_neighbour_ops()`.
 """
 
 from __future__ import annotations
@@ -19,11 +21,15 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["farthest_point_sampling"]
+__all__ = ["farthest_point_sampling", "set_reference_kernel"]
 
 # Sentinels in the running min-distance array; real distances are >= 0.
 _PICKED = -1.0
 _PADDED = -2.0
+
+# True: `farthest_point_sampling` runs the first implementation (`_fps_reference`). Read when it
+# is called, so inside a jit when that jit is traced.
+_USE_REFERENCE = False
 
 
 @functools.partial(jax.jit, static_argnames=("num_samples",))
@@ -78,6 +84,20 @@ def _fps_reference(xyz, mask, num_samples):
     return idx, valid
 
 
+def set_reference_kernel(reference: bool) -> bool:
+    """Makes `farthest_point_sampling` run the first implementation (True) or the fast one
+    (False, the default); returns the previous setting.
+
+    Both pick the same points (tests/ops). Read when `farthest_point_sampling` is called, so a
+    jitted caller keeps the kernel it was traced with: trace (call a fresh jit) after switching.
+    For a scoped switch use `testing.reference_neighbour_ops()`.
+    """
+    global _USE_REFERENCE
+    old = _USE_REFERENCE
+    _USE_REFERENCE = bool(reference)
+    return old
+
+
 def _prepare(xyz, mask, num_samples):
     xyz = jnp.asarray(xyz)
     mask = jnp.asarray(mask, bool)
@@ -104,7 +124,7 @@ def farthest_point_sampling(xyz: jax.Array, mask: jax.Array, num_samples: int) -
       valid: [S] bool. If fewer than S points are valid, the extra slots repeat an already chosen
         valid index with valid False (all False, idx 0, if no point is valid).
     """
-    return _fps(*_prepare(xyz, mask, num_samples))
+    return (_fps_reference if _USE_REFERENCE else _fps)(*_prepare(xyz, mask, num_samples))
 
 
 def _farthest_point_sampling_reference(xyz, mask, num_samples: int):

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["voxel_downsample", "range_crop", "VOXEL_KEY_LIMIT"]
+__all__ = ["voxel_downsample", "voxel_downsample_unchecked", "range_crop", "VOXEL_KEY_LIMIT", "VOXEL_REDUCTIONS"]
 
 # Voxel indices are computed as float32 ``floor(x / voxel_size)`` and stored as int32. float32
 # represents every integer below 2**24 exactly, so cell indices are exact for
@@ -21,6 +21,9 @@ __all__ = ["voxel_downsample", "range_crop", "VOXEL_KEY_LIMIT"]
 # is clamped to the edge cell, so far-away points merge into one boundary voxel instead of
 # wrapping around int32 and landing in an arbitrary voxel.
 VOXEL_KEY_LIMIT = 2**24
+# In-jit reductions of the voxel runs: "segment" (segment_sum over the sorted runs, the one
+# `voxel_downsample` uses) and "scan" (a segmented associative scan, no scatter-add).
+VOXEL_REDUCTIONS = ("segment", "scan")
 
 
 def _segment_scan_add(starts: jax.Array, values: jax.Array) -> jax.Array:
@@ -82,7 +85,7 @@ def _voxel_downsample(xyz, mask, voxel_size, reduce="segment"):
         )
         count = jnp.maximum(sums[:, 3:], 1)
         out = corner.astype(dtype) * voxel_size + sums[:, :3] / count
-    else:  # pragma: no cover - private switch used by the benchmark
+    else:  # pragma: no cover - checked by voxel_downsample_unchecked
         raise ValueError(f"reduce must be 'scan' or 'segment', got {reduce!r}")
     out_mask = jnp.arange(n) < num_voxels
     out = jnp.where(out_mask[:, None], out, jnp.zeros((), dtype))
@@ -107,7 +110,8 @@ def voxel_downsample(xyz: jax.Array, mask: jax.Array, voxel_size) -> tuple[jax.A
     beyond it are clamped into the edge voxel. Implementation: one multi-key sort, then a
     segment_sum over the already sorted voxel runs. The alternative reduction without any
     scatter (a segmented associative scan, ``reduce="scan"``) measured no faster on CPU and
-    compiles ~4x slower (`python -m benchmarks.data voxel-pad`), so it is kept only as a private option.
+    compiles ~4x slower (`python -m benchmarks.data voxel-pad`); `voxel_downsample_unchecked`
+    runs either.
     """
     xyz = jnp.asarray(xyz)
     mask = jnp.asarray(mask)
@@ -120,6 +124,20 @@ def voxel_downsample(xyz: jax.Array, mask: jax.Array, voxel_size) -> tuple[jax.A
     if not isinstance(voxel_size, jax.core.Tracer) and float(voxel_size) <= 0:
         raise ValueError(f"voxel_downsample: voxel_size must be > 0 metres, got {voxel_size}")
     return _voxel_downsample(xyz, mask.astype(bool), voxel_size)
+
+
+def voxel_downsample_unchecked(xyz: jax.Array, mask: jax.Array, voxel_size, reduce: str = "segment"):
+    """`voxel_downsample`'s jitted body without its argument checks, with the in-jit reduction
+    to use (one of VOXEL_REDUCTIONS; "segment" is `voxel_downsample`'s, "scan" gives the same
+    voxels without a scatter-add).
+
+    xyz: [N, 3] float, metres; mask: [N] bool; voxel_size: scalar > 0, metres (may be traced).
+    Returns (xyz_out [N, 3], mask_out [N]) as `voxel_downsample`. For the benchmark of the two
+    reductions and its tests (`testing.voxel_downsample`); callers use `voxel_downsample`.
+    """
+    if reduce not in VOXEL_REDUCTIONS:
+        raise ValueError(f"voxel_downsample_unchecked: reduce must be one of {VOXEL_REDUCTIONS}, got {reduce!r}")
+    return _voxel_downsample(xyz, mask, voxel_size, reduce=reduce)
 
 
 def range_crop(xyz: jax.Array, mask: jax.Array, min_range, max_range) -> jax.Array:
