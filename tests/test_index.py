@@ -244,3 +244,15 @@ def test_measure_candidates_matches_the_one_pair_composition(filled):
     assert np.asarray(fast[3])[valid].min() >= 3 and np.asarray(fast[4])[valid].max() > 0.5  # not a trivial case
     beta4, _, _, _ = index_lib.verify_candidates(*args, **kw)
     np.testing.assert_array_equal(np.asarray(beta4), np.asarray(fast[0]))
+
+
+def test_stored_cloud_is_the_encoded_points(filled):
+    idx, scans = filled
+    _, xyz, _, mask = idx.encode(scans[3], 3)  # the id add() gave it (its preprocessing key)
+    got_xyz, got_mask = idx.stored_cloud(3)
+    np.testing.assert_array_equal(got_mask, np.asarray(mask))
+    np.testing.assert_array_equal(got_xyz[got_mask], np.asarray(xyz)[np.asarray(mask)])
+    other_xyz, _ = idx.stored_cloud(4)  # control: another scan's points
+    assert not np.array_equal(other_xyz, got_xyz)
+    with pytest.raises(IndexError, match="stored scan 8: the index holds 8"):
+        idx.stored_cloud(len(idx))

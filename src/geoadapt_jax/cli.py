@@ -398,8 +398,7 @@ def _score_index(args, idx, view, closures, decisions) -> None:
     off = [c for c, d, te, re in zip(closures, dist_c, te_c, re_c) if d <= args.radius and (te > 0.3 or re > 2.0)]
     check = None
     if off:
-        st = idx._store
-        fe, fg = ground_truth_check(off, poses, lambda i: (st.xyz[i], st.mask[i]))
+        fe, fg = ground_truth_check(off, poses, idx.stored_cloud)
         check = {"inaccurate": len(off), "estimate_fits_better": int(np.sum(fe > fg)),
                  "fitness_estimate_median": float(np.median(fe)), "fitness_ground_truth_median": float(np.median(fg))}
         _say(f"ground-truth check: of the {len(off)} true closures outside 0.3 m / 2 deg (horizontal part), "

@@ -653,6 +653,13 @@ class LoopClosureIndex:
     def __len__(self) -> int:
         return self._store.size
 
+    def stored_cloud(self, i: int):
+        """(xyz [N, 3] float32, mask [N] bool) of stored scan ``i`` (0-based, in the order added):
+        the preprocessed points the index verified it with (views, not copies)."""
+        if not 0 <= int(i) < self._store.size:
+            raise IndexError(f"stored scan {i}: the index holds {self._store.size}")
+        return self._store.xyz[int(i)], self._store.mask[int(i)]
+
     @property
     def bytes_per_scan(self) -> int:
         s = self._store
