@@ -144,24 +144,13 @@ def simulated_clouds(ids, n: int, c: int, seed: int = 0):
     return xyz, feat, np.arange(n)[None, :] < count[:, None]
 
 
-def _sorted_median(x, valid):
-    """The anchor context's masked median as it was computed before: a full sort of the K values."""
-    import jax.numpy as jnp
-
-    big = jnp.finfo(x.dtype).max
-    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
-    n = jnp.sum(valid, axis=-1)
-    take = lambda i: jnp.take_along_axis(srt, i[..., None], axis=-1)[..., 0]  # noqa: E731
-    return jnp.where(n > 0, 0.5 * (take(jnp.maximum((n - 1) // 2, 0)) + take(jnp.maximum(n // 2, 0))), 0.0)
-
-
 @contextlib.contextmanager
 def _previous_settings():
     """The GCC as it ran before this benchmark: the matching's tournament over all rows in 4 MiB
     steps and the context's median by a full sort (the same numbers, computed the old way)."""
     from geoadapt_jax import testing
 
-    with testing.kernel_settings(argmin_block=1, match_bytes=4 << 20), testing.context_median(_sorted_median):
+    with testing.kernel_settings(argmin_block=1, match_bytes=4 << 20), testing.context_median(testing.sorted_median):
         yield
 
 

@@ -54,15 +54,6 @@ def test_reference_neighbour_ops_restored_after_an_error():
     assert "_knn_reference_jit" not in _jaxpr(lambda p: ops.knn(p, p, jnp.ones(50, bool), 4), pts)
 
 
-def _full_sort_median(x, valid):
-    """The median by a full sort of the K values (what the context's median was before)."""
-    big = jnp.finfo(x.dtype).max
-    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
-    n = jnp.sum(valid, axis=-1)
-    take = lambda i: jnp.take_along_axis(srt, i[..., None], axis=-1)[..., 0]  # noqa: E731
-    return jnp.where(n > 0, 0.5 * (take(jnp.maximum((n - 1) // 2, 0)) + take(jnp.maximum(n // 2, 0))), 0.0)
-
-
 def test_context_median_replaces_the_median_and_restores_it():
     rng = np.random.default_rng(0)
     prof = rng.uniform(size=(2, 6, 4)).astype(np.float32)
@@ -70,7 +61,7 @@ def test_context_median_replaces_the_median_and_restores_it():
     valid = np.ones((2, 6), bool)
     valid[1, 3:] = False
     want = np.asarray(classifier.context_features(prof, score, valid))
-    with testing.context_median(_full_sort_median):
+    with testing.context_median(testing.sorted_median):
         same = np.asarray(classifier.context_features(prof, score, valid))
     np.testing.assert_allclose(same, want, rtol=1e-6, atol=1e-6)  # another route to the same medians
     # Control: a median of 0 makes the relative halves equal the absolute ones.
@@ -104,3 +95,17 @@ def test_voxel_downsample_scan_gives_the_same_voxels():
     b = ops.voxel_downsample(xyz, mask, 1.0)
     np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-5)
+
+
+def test_sorted_median_and_the_library_median_against_numpy():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(7, 9)).astype(np.float32)
+    valid = rng.uniform(size=(7, 9)) < 0.6
+    valid[0] = False  # no valid value: 0
+    valid[1] = True
+    want = np.array([np.median(r[v].astype(np.float64)) if v.any() else 0.0 for r, v in zip(x, valid)])
+    np.testing.assert_allclose(np.asarray(testing.sorted_median(jnp.asarray(x), jnp.asarray(valid))), want, rtol=1e-6)
+    # The library's median sums the two middles before halving, which overflows (to a discarded
+    # inf) on a row with nothing valid; this suite runs with jax_debug_infs, so that row is left out.
+    got = classifier.masked_median(jnp.asarray(x[1:]), jnp.asarray(valid[1:]))
+    np.testing.assert_allclose(np.asarray(got), want[1:], rtol=1e-6)

@@ -74,6 +74,7 @@ __all__ = [
     "safe_norm",
     "score_pairs_reference",
     "sort_desc_nonneg",
+    "sorted_median",
     "verify_candidates_reference",
     "voxel_downsample",
 ]
@@ -127,6 +128,26 @@ def context_median(median_fn):
         yield
     finally:
         classifier.set_context_median(old)
+
+
+def sorted_median(x, valid):
+    """Reference of the anchor context's masked median by a full sort of the K values (how it
+    was computed before the TopK route of `masked_median`).
+
+    x: [..., K] float; valid: [..., K] bool. Returns [...]: the median of the valid values (the
+    mean of the two middle ones for an even count), 0 where none is valid.
+    """
+    import jax.numpy as jnp
+
+    big = jnp.finfo(x.dtype).max
+    srt = jnp.sort(jnp.where(valid, x, big), axis=-1)
+    n = jnp.sum(valid, axis=-1)
+
+    def take(i):
+        return jnp.take_along_axis(srt, i[..., None], axis=-1)[..., 0]
+
+    # Halves first: with no valid value both middles are the float's maximum, whose sum overflows.
+    return jnp.where(n > 0, 0.5 * take(jnp.maximum((n - 1) // 2, 0)) + 0.5 * take(jnp.maximum(n // 2, 0)), 0.0)
 
 
 def voxel_downsample(xyz, mask, voxel_size, reduce: str = "segment"):
