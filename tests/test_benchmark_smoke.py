@@ -61,3 +61,22 @@ def test_pseudo_label_options_on_a_pipeline_workdir(smoke_run):
     res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert "| iters5 |" in res.stdout and "reproduces the workdir's betas exactly: True" in res.stdout, res.stdout[-2000:]
+
+
+@pytest.mark.slow
+def test_revisit_changes_with_a_pipeline_model(smoke_run):
+    # The learned columns need a trained model of the config's shape: the smoke run's workdir.
+    _, work, _ = smoke_run
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    cmd = [sys.executable, "-m", "benchmarks.revisit_changes", "--smoke", "--variant", "smoke",
+           "--checkpoint", str(work / "bundles" / "gcc")]
+    res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    row = next(line for line in res.stdout.splitlines() if line.startswith("| forest | vlp16 | v1 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cells) == 11 and all(0.0 <= float(c) <= 100.0 for c in cells[8:]), row
+    # A model of another shape is refused, naming the checkpoint.
+    demo_config = [c for c in cmd if c not in ("--variant", "smoke")]
+    bad = subprocess.run(demo_config, cwd=REPO_ROOT, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert bad.returncode != 0 and "is not the one of the config" in bad.stderr, bad.stderr[-2000:]
