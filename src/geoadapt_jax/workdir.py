@@ -216,14 +216,17 @@ class Run:
 
     def save_stage(self, stage: str, model_cfg, preprocess_cfg, params, gcc_cfg=None, gcc_params=None) -> list:
         """Writes the stage's bundle (``checkpoints.save_bundle``; a bundle of an earlier attempt
-        of the stage is replaced) and returns its files, for the stage's marker."""
+        of the stage is replaced) and returns its files, for the stage's marker. Every process of
+        a multi-host run calls it (orbax saves collectively); only the first removes the old one."""
         import shutil
 
+        from geoadapt_jax import distributed
         from geoadapt_jax.checkpoints import save_bundle
 
         path = self.bundle_path(stage)
-        if path.exists():
+        if path.exists() and distributed.is_main_process():
             shutil.rmtree(path)  # an earlier attempt's, which its marker no longer vouches for
+        distributed.sync(f"bundle-cleared:{stage}")
         path.parent.mkdir(exist_ok=True)
         save_bundle(path, model_cfg, preprocess_cfg, params, gcc_cfg, gcc_params,
                     meta={"stage": stage})
