@@ -60,7 +60,7 @@ def test_adaptation_stages_only_see_an_unlabelled_view(smoke_run, monkeypatch):
     seen = []
     real = pipeline.pseudo_label_stage
 
-    def spy(config, run, params, model_cfg, gcc_params, gcc_cfg, view, pre_cfg, mesh=None):
+    def spy(config, run, params, model_cfg, gcc_params, gcc_cfg, view, pre_cfg, mesh=None, section=None):
         seen.append(view)
         raise SystemExit("stop after checking the view")
 
