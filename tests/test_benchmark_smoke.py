@@ -16,7 +16,7 @@ RUNS = [
     ("train", "throughput"), ("train", "profile"),
     ("data", "voxel-pad"), ("data", "loading"), ("data", "synthetic"),
     ("index", "latency"),
-    ("revisit_changes", None),
+    ("revisit_changes", None), ("encoder", "study"),
 ]
 NEEDS_REAL = {("data", "voxel-pad"), ("data", "loading")}
 

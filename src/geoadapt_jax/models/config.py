@@ -45,6 +45,17 @@ class ModelConfig:
       invariance from augmentation).
     global_projection: ReLU point features -> GeM -> a linear layer on the pooled vector
       (instead of GeM of the MLP's linear output).
+    global_pool: "gem" (the paper's) or "netvlad": the point MLP ends at netvlad_dim channels,
+      NetVLAD with netvlad_clusters centres pools them and a linear layer maps the
+      [netvlad_clusters * netvlad_dim] vector to global_dim (global_projection is then unused).
+    sa_conv: "pointnet" (shared MLP on each neighbour, then max-pool) or "kpconv": a
+      kernel-point convolution (15 rigid kernel points, linear influence of width kp_sigma in
+      units of each neighbourhood's extent) to the level's first width, then the rest of its
+      widths as a per-centre MLP (models.layers.KPConv).
+    global_levels: the set-abstraction levels whose features the global head reads, as indices
+      into sa_centres (default: the coarsest only). Several levels are pooled one by one (each
+      with its own point MLP and pooling) and their pooled vectors concatenated before the last
+      linear layer: multi-scale context for the descriptor.
     """
 
     num_points: int = 1024
@@ -65,9 +76,15 @@ class ModelConfig:
     layer_norm: bool = True
     yaw_invariant: bool = False
     global_projection: bool = False
+    global_pool: str = "gem"
+    netvlad_clusters: int = 16
+    netvlad_dim: int = 64
+    global_levels: tuple = (-1,)
+    sa_conv: str = "pointnet"
+    kp_sigma: float = 0.4
 
     def __post_init__(self):
-        for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp"):
+        for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp", "global_levels"):
             object.__setattr__(self, name, _tuplify(getattr(self, name)))
         levels = len(self.sa_centres)
         if not (len(self.sa_k) == len(self.sa_radius) == len(self.sa_mlps) == len(self.fp_mlps) == levels):
@@ -76,6 +93,15 @@ class ModelConfig:
                 f"level; got lengths {len(self.sa_centres)}, {len(self.sa_k)}, {len(self.sa_radius)}, "
                 f"{len(self.sa_mlps)}, {len(self.fp_mlps)}"
             )
+        if self.sa_conv not in ("pointnet", "kpconv"):
+            raise ValueError(f"ModelConfig: sa_conv must be 'pointnet' or 'kpconv'; got {self.sa_conv!r}")
+        if self.global_pool not in ("gem", "netvlad"):
+            raise ValueError(f"ModelConfig: global_pool must be 'gem' or 'netvlad'; got {self.global_pool!r}")
+        if not self.global_levels or any(not -levels <= int(i) < levels for i in self.global_levels):
+            raise ValueError(f"ModelConfig: global_levels must index the {levels} set-abstraction levels "
+                             f"(-{levels} .. {levels - 1}); got {self.global_levels}")
+        if len({int(i) % levels for i in self.global_levels}) != len(self.global_levels):
+            raise ValueError(f"ModelConfig: global_levels names a level twice: {self.global_levels}")
         sizes = (self.num_points,) + tuple(self.sa_centres)
         if any(b > a for a, b in zip(sizes, sizes[1:])):
             raise ValueError(f"ModelConfig: centres must not grow from level to level; got num_points then {sizes[1:]}")

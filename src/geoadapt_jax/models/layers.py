@@ -111,8 +111,53 @@ def yaw_invariant_point_features(xyz: jax.Array) -> jax.Array:
     return jnp.stack([jnp.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2 + 1e-12), xyz[..., 2]], axis=-1)
 
 
+def kernel_points() -> jax.Array:
+    """The 15 fixed kernel points of :class:`KPConv` in the unit ball: the centre, the 6 axis
+    points and the 8 cube corners, all but the centre at radius 2/3. [15, 3] float32."""
+    axes = jnp.concatenate([jnp.eye(3), -jnp.eye(3)])
+    corners = jnp.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], jnp.float32) / jnp.sqrt(3.0)
+    return jnp.concatenate([jnp.zeros((1, 3)), axes, corners]).astype(jnp.float32) * jnp.array([1.0] + [2 / 3] * 14,
+                                                                                                jnp.float32)[:, None]
+
+
+class KPConv(nn.Module):
+    """Kernel-point convolution on padded neighbourhoods (Thomas et al., KPConv, rigid kernel).
+
+    Each neighbour's offset is scaled into the unit ball by its neighbourhood's extent (the
+    farthest valid neighbour: kNN neighbourhoods have no fixed radius) and correlated with the
+    fixed kernel points by the linear influence max(0, 1 - |y - x_p| / sigma); the features
+    weighted by each kernel point's influence are averaged over the valid neighbours, and one
+    weight matrix per kernel point (a Dense on the [P * C] stack) maps them to ``features``.
+
+    rel: [B, S, k, 3] neighbour offsets from their centre; feat: [B, S, k, C]; valid: [B, S, k]
+    -> [B, S, features] (0 where a centre has no valid neighbour).
+    """
+
+    features: int
+    sigma: float = 0.4
+
+    @nn.compact
+    def __call__(self, rel, feat, valid):
+        kp = kernel_points()  # [P, 3]
+        v = valid[..., None].astype(rel.dtype)
+        d = jnp.sqrt(jnp.sum(rel * rel, axis=-1) + 1e-12) * valid  # [B, S, k]
+        extent = jnp.maximum(jnp.max(d, axis=-1), 1e-6)[..., None, None]  # [B, S, 1, 1]
+        y = rel / extent
+        dist = jnp.sqrt(jnp.sum((y[..., None, :] - kp) ** 2, axis=-1) + 1e-12)  # [B, S, k, P]
+        infl = jnp.maximum(0.0, 1.0 - dist / self.sigma) * v
+        agg = jnp.einsum("bskp,bskc->bspc", infl, feat)
+        count = jnp.maximum(jnp.sum(v, axis=2), 1.0)[..., None]  # [B, S, 1, 1]
+        agg = (agg / count).reshape(agg.shape[:2] + (-1,))
+        out = nn.Dense(self.features, name="weights")(agg)
+        return jnp.where(jnp.any(valid, axis=-1)[..., None], out, 0.0)
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: FPS centres, group neighbours, shared MLP, masked max-pool.
+
+    With ``conv="kpconv"`` the shared MLP and max-pool over each neighbourhood are replaced by a
+    kernel-point convolution (:class:`KPConv`) to widths[0], then the rest of the widths as a
+    per-centre MLP.
 
     Inputs (batched): xyz [B, N, 3], mask [B, N], feat [B, N, C].
     Outputs: centres [B, S, 3], centre mask [B, S], features [B, S, widths[-1]] (0 where masked).
@@ -128,6 +173,8 @@ class SetAbstraction(nn.Module):
     coord_scale: float
     layer_norm: bool = True
     yaw_invariant: bool = False
+    conv: str = "pointnet"
+    kp_sigma: float = 0.4
 
     @nn.compact
     def __call__(self, xyz, mask, feat):
@@ -140,9 +187,17 @@ class SetAbstraction(nn.Module):
         if self.yaw_invariant:
             rel = yaw_invariant_offsets(rel, centres)
         h = jnp.concatenate([rel, take(feat, nidx)], axis=-1)
-        h = SharedMLP(self.widths, self.layer_norm, name="mlp")(h)
         cmask = cvalid & jnp.any(nvalid, axis=-1)
-        out = masked_max(h, nvalid, axis=2)
+        if self.conv == "kpconv":
+            out = KPConv(self.widths[0], self.kp_sigma, name="kpconv")(rel, h, nvalid)
+            if self.layer_norm:
+                out = nn.LayerNorm(name="kpconv_norm")(out)
+            out = nn.relu(out)
+            if len(self.widths) > 1:
+                out = SharedMLP(self.widths[1:], self.layer_norm, name="mlp")(out)
+        else:
+            h = SharedMLP(self.widths, self.layer_norm, name="mlp")(h)
+            out = masked_max(h, nvalid, axis=2)
         centres = jnp.where(cmask[..., None], centres, 0.0)
         return centres, cmask, jnp.where(cmask[..., None], out, 0.0)
 
@@ -189,3 +244,29 @@ class GeM(nn.Module):
         lse = jax.nn.logsumexp(z, axis=1)
         lse = jnp.where(jnp.any(mask, axis=1)[:, None], lse, p * jnp.log(self.eps))
         return jnp.exp((lse - jnp.log(count)) / p)
+
+
+class NetVLAD(nn.Module):
+    """NetVLAD pooling over the valid rows (Arandjelovic et al.; PointNetVLAD's head for clouds).
+
+    Soft-assigns every row to ``clusters`` learned centres (softmax of a linear map), sums the
+    residuals to each centre weighted by the assignment, L2-normalises each centre's residual
+    sum (intra-normalisation) and then the flattened [clusters * C] vector. Invalid rows get
+    zero assignment, so padding cannot leak in. x: [B, S, C], mask: [B, S] -> [B, clusters * C];
+    a cloud without valid rows gives zeros.
+    """
+
+    clusters: int = 16
+    eps: float = 1e-12
+
+    @nn.compact
+    def __call__(self, x, mask):
+        c = x.shape[-1]
+        centres = self.param("centres", nn.initializers.normal(stddev=1.0 / jnp.sqrt(c)), (self.clusters, c))
+        logits = nn.Dense(self.clusters, name="assign")(x)  # [B, S, K]
+        a = jax.nn.softmax(logits, axis=-1) * mask[..., None].astype(x.dtype)
+        # sum_i a_ik (x_i - c_k) = (a^T x)_k - (sum_i a_ik) c_k
+        v = jnp.einsum("bsk,bsc->bkc", a, x) - jnp.sum(a, axis=1)[..., None] * centres[None]
+        v = v * jax.lax.rsqrt(jnp.sum(v * v, axis=-1, keepdims=True) + self.eps)
+        v = v.reshape(v.shape[0], -1)
+        return v * jax.lax.rsqrt(jnp.sum(v * v, axis=-1, keepdims=True) + self.eps)

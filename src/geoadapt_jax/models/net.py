@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from geoadapt_jax.models.config import ModelConfig
-from geoadapt_jax.models.layers import GeM, FeaturePropagation, SetAbstraction, SharedMLP, yaw_invariant_point_features
+from geoadapt_jax.models.layers import (GeM, FeaturePropagation, NetVLAD, SetAbstraction, SharedMLP,
+                                       yaw_invariant_point_features)
 
 ENCODER, GLOBAL_HEAD, LOCAL_DECODER = "encoder", "global_head", "local_decoder"
 
@@ -37,30 +38,49 @@ class Encoder(nn.Module):
         for i in range(len(c.sa_centres)):
             xyz, mask, feat = SetAbstraction(
                 c.sa_centres[i], c.sa_k[i], c.sa_radius[i], c.sa_mlps[i], c.coord_scale, c.layer_norm,
-                c.yaw_invariant, name=f"sa_{i}"
+                c.yaw_invariant, c.sa_conv, c.kp_sigma, name=f"sa_{i}"
             )(xyz, mask, feat)
             levels.append((xyz, mask, feat))
         return levels
 
 
 class GlobalHead(nn.Module):
-    """Shallow decoder (point MLP) on the coarsest level, then GeM over its valid points."""
+    """Shallow decoder (point MLP) on set-abstraction levels, pooled over their valid points.
+
+    Called with the encoder's set-abstraction levels (coarsest last); reads those in
+    cfg.global_levels. One level with GeM is the paper's head (GeM of the MLP's output, or with
+    global_projection a linear map of GeM of ReLU features); NetVLAD pooling, or several
+    levels (each pooled alone, the pooled vectors concatenated), end in a linear layer to
+    global_dim.
+    """
 
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, feat, mask):
+    def __call__(self, sa_levels):
         c = self.cfg
-        if c.global_projection:
-            # GeM of non-negative (ReLU) point features, then a linear map of the pooled vector:
-            # the projection can remove the component every cloud shares, which otherwise
-            # dominates GeM's output and lets batch-hard triplet training collapse.
-            h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=True, name="mlp")(feat)
-            g = GeM(c.gem_p_init, c.gem_eps, name="gem")(h, mask)
+        n = len(sa_levels)
+        chosen = [int(i) % n for i in c.global_levels]
+        single = len(chosen) == 1
+        pooled = []
+        for i in chosen:
+            _, mask, feat = sa_levels[i]
+            sfx = "" if single else f"_l{i}"
+            if c.global_pool == "netvlad":
+                h = SharedMLP(tuple(c.global_mlp) + (c.netvlad_dim,), c.layer_norm, final_activation=False,
+                              name="mlp" + sfx)(feat)
+                pooled.append(NetVLAD(c.netvlad_clusters, name="netvlad" + sfx)(h, mask))
+            else:
+                # GeM of non-negative (ReLU) point features before a linear map of the pooled
+                # vector: the projection can remove the component every cloud shares, which
+                # otherwise dominates GeM's output and lets batch-hard triplet training collapse.
+                relu = c.global_projection or not single
+                h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=relu,
+                              name="mlp" + sfx)(feat)
+                pooled.append(GeM(c.gem_p_init, c.gem_eps, name="gem" + sfx)(h, mask))
+        g = jnp.concatenate(pooled, axis=-1)
+        if c.global_pool == "netvlad" or c.global_projection or not single:
             g = nn.Dense(c.global_dim, name="projection")(g)
-        else:
-            h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=False, name="mlp")(feat)
-            g = GeM(c.gem_p_init, c.gem_eps, name="gem")(h, mask)
         return _l2_normalize(g) if c.global_normalize else g
 
 
@@ -103,8 +123,7 @@ class PlaceRecognitionNet(nn.Module):
         # overflow on them, although no masked row is ever read into a valid output.
         xyz = jnp.where(mask[..., None], xyz, 0.0).astype(jnp.float32)
         levels = Encoder(self.cfg, name=ENCODER)(xyz, mask)
-        _, cmask, cfeat = levels[-1]
-        out = {"global": GlobalHead(self.cfg, name=GLOBAL_HEAD)(cfeat, cmask)}
+        out = {"global": GlobalHead(self.cfg, name=GLOBAL_HEAD)(levels[1:])}
         if with_local:
             out["local"] = LocalDecoder(self.cfg, name=LOCAL_DECODER)(levels)
         return out

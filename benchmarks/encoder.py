@@ -1,0 +1,192 @@
+"""Encoder study: R@1 against minutes of training on this CPU, one lever of the model or its
+schedule at a time, on a real or simulated target.
+
+  .venv/bin/python -m benchmarks.encoder study --target kitti_bev:05 --levers base,adapt_x10,netvlad
+  .venv/bin/python -m benchmarks.encoder study --target kitti_bev:05 --root /tmp/encoder --write
+  .venv/bin/python -m benchmarks.encoder study --smoke         # the :smoke config, two levers (checks that it runs)
+
+Each lever is a set of `--config.` overrides of the target's experiment config (LEVERS). For
+each, the pipeline itself (`python -m experiments.run`, one subprocess) pre-trains on the
+simulated source and re-trains on the target with its ground truth (`--stages=supervised`:
+the supervised bound of the README's tables, the stage that says what the encoder can learn
+on the target at all); a lever that changes neither the model nor pre-training reuses the
+"base" lever's pre-trained model (its bundle and stage marker are copied, so that stage is
+not run again). The bundles the stages wrote are then evaluated here as the evaluate stage
+evaluates them (the target's protocol, `eval.analysis.evaluate_method`): "source only" (the
+pre-trained model) and "supervised". Training minutes are the stages' own wall-clock seconds
+from their markers (`stages/<stage>.json`), on this machine's cores; a reused pre-training
+counts with its own minutes.
+
+Targets: ``kitti_bev:05`` / ``kitti_bev:02`` (experiments/synthetic_urban_to_kitti_bev.py,
+with the version-1 simulated source as in the README's real-target table), ``forest``
+(experiments/synthetic_urban_to_forest.py, the embedded default), ``smoke`` (its :smoke).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+from benchmarks import harness
+
+# name -> (what changes, --config overrides, reuses base's pre-training)
+LEVERS = {
+    "base": ("the demo's model and schedule (1,024 points, GeM, 5 x 100 pre-training, 3 x 80 re-training steps)",
+             [], False),
+    "adapt_x4": ("re-training 4 x longer (12 x 80 steps)",
+                 ["--config.adapt.epochs=12", "--config.adapt.decay_epochs=(9,)"], True),
+    "adapt_x10": ("re-training 10 x longer (10 x 240 steps)",
+                  ["--config.adapt.epochs=10", "--config.adapt.decay_epochs=(8,)",
+                   "--config.adapt.steps_per_epoch=240"], True),
+    "netvlad": ("NetVLAD head (16 clusters of 64-d features) instead of GeM",
+                ["--config.model.global_pool=netvlad"], False),
+    "multiscale": ("global head on both set-abstraction levels (256 and 64 centres), pooled and concatenated",
+                   ["--config.model.global_levels=(0,1)"], False),
+    "kpconv": ("kernel-point convolutions (15 rigid kernel points) instead of the shared MLP + max-pool of each level",
+               ["--config.model.sa_conv=kpconv"], False),
+    "points_2048": ("2,048 points (512 / 128 centres)",
+                    ["--config.model.num_points=2048", "--config.model.sa_centres=(512,128)",
+                     "--config.preprocess.source.num_points=2048", "--config.preprocess.target.num_points=2048"],
+                    False),
+    "pretrain_x4": ("pre-training 4 x longer (20 x 100 steps)",
+                    ["--config.pretrain.epochs=20", "--config.pretrain.decay_epochs=(16,)"], False),
+}
+
+TARGETS = {
+    "kitti_bev:05": ("experiments/synthetic_urban_to_kitti_bev.py:05", ["--config.source.generate.revisit_changes=v1"]),
+    "kitti_bev:02": ("experiments/synthetic_urban_to_kitti_bev.py:02", ["--config.source.generate.revisit_changes=v1"]),
+    "forest": ("experiments/synthetic_urban_to_forest.py", []),
+    "smoke": ("experiments/synthetic_urban_to_forest.py:smoke", []),
+}
+
+
+def _split(value: str) -> list[str]:
+    return [v for v in value.split(",") if v]
+
+
+def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None) -> float:
+    """Runs the pipeline's supervised stage (and pre-training, unless reused) in a subprocess;
+    returns its wall-clock seconds."""
+    if reuse is not None and not (workdir / "stages" / "pretrain.json").exists():
+        # Every output the marker lists (the bundle's files, the validation), then the marker.
+        marker = reuse / "stages" / "pretrain.json"
+        for rel in json.loads(marker.read_text())["outputs"]:
+            (workdir / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(reuse / rel, workdir / rel)
+        (workdir / "stages").mkdir(parents=True, exist_ok=True)
+        shutil.copy2(marker, workdir / "stages" / "pretrain.json")
+    cmd = [sys.executable, "-m", "experiments.run", f"--config={config_arg}", *overrides,
+           "--stages=supervised", f"--workdir={workdir}"]
+    print("  $", " ".join(cmd), flush=True)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    return time.perf_counter() - t0
+
+
+def evaluate_lever(workdir: pathlib.Path) -> dict:
+    """The workdir's source-only and supervised bundles on the target's protocol, as the
+    evaluate stage computes them (under the experiment config the run wrote, config.json):
+    {"source_only": {...}, "supervised": {...}}."""
+    import ml_collections
+
+    from geoadapt_jax import pipeline
+    from geoadapt_jax.checkpoints import load_bundle
+    from geoadapt_jax.data.registry import open_dataset
+    from geoadapt_jax.embedding import embed_clouds
+    from geoadapt_jax.eval.analysis import evaluate_method
+    from geoadapt_jax.train.config import typed_section
+
+    config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
+    target = open_dataset(config.target)
+    proto = pipeline.eval_protocol(target, typed_section(config, "eval"))
+    model_cfg, pre, _ = pipeline.model_configs(config)
+    out = {}
+    for method, stage in (("source_only", "pretrain"), ("supervised", "supervised")):
+        b = load_bundle(workdir / "bundles" / stage)
+        emb = embed_clouds(b.params, model_cfg, target, proto.rows, pre["target"], batch_size=int(config.embed_batch),
+                           seed=int(config.seed), with_local=False, keep_clouds=False)
+        r = evaluate_method(proto, emb["global"])
+        r.pop("curve", None)
+        out[method] = r
+    return out
+
+
+def stage_minutes(workdir: pathlib.Path) -> dict:
+    """{stage: minutes} from the workdir's stage markers."""
+    out = {}
+    for stage in ("pretrain", "supervised"):
+        p = workdir / "stages" / f"{stage}.json"
+        if p.exists():
+            out[stage] = float(json.loads(p.read_text())["seconds"]) / 60.0
+    return out
+
+
+def study(args) -> list:
+    config_arg, target_overrides = TARGETS[args.target]
+    extra = list(args.override or [])
+    levers = _split(args.levers)
+    unknown = [n for n in levers if n not in LEVERS]
+    if unknown:
+        raise SystemExit(f"benchmarks.encoder: unknown levers {unknown}; known: {sorted(LEVERS)}")
+    if any(LEVERS[n][2] for n in levers) and "base" not in levers:
+        levers = ["base"] + levers  # the levers that reuse its pre-training need it
+    levers = sorted(levers, key=lambda n: n != "base")
+    if args.smoke:  # a fresh folder each time, with the smoke worlds in it
+        args.root = tempfile.mkdtemp(prefix="geoadapt_encoder_smoke_")
+        extra += [f"--config.source.root={args.root}/data", f"--config.target.root={args.root}/data"]
+    root = pathlib.Path(args.root) / args.target.replace(":", "_")
+    rows = []
+    for name in levers:
+        what, overrides, reuse = LEVERS[name]
+        overrides = target_overrides + extra + overrides + (list(args.smoke_overrides) if args.smoke else [])
+        wd = root / name
+        print(f"[encoder] {args.target} lever {name}: {what}", flush=True)
+        wall = train_lever(config_arg, overrides, wd, root / "base" if reuse else None)
+        r = evaluate_lever(wd)
+        m = stage_minutes(wd)
+        rows.append((name, what, m, wall, r))
+        print(f"[encoder] {name}: pretrain {m.get('pretrain', 0):.1f} min, supervised {m.get('supervised', 0):.1f} min; "
+              f"R@1 source only {r['source_only']['R@1']:.2f}, supervised {r['supervised']['R@1']:.2f}", flush=True)
+    lines = [f"Target {args.target} ({config_arg}), supervised bound and source only per lever; minutes of training "
+             f"are the stages' wall clock on this CPU.", "",
+             "| lever | what changes | pre-training min | re-training min | training min | source only R@1 | "
+             "supervised R@1 | supervised R@5 | supervised F1max |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, what, m, wall, r in rows:
+        s = r["supervised"]
+        f1 = f"{s['F1max']:.3f}" if "F1max" in s else "-"
+        lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {m.get('supervised', 0):.1f} | "
+                     f"{m.get('pretrain', 0) + m.get('supervised', 0):.1f} | {r['source_only']['R@1']:.2f} | "
+                     f"{s['R@1']:.2f} | {s['R@5']:.2f} | {f1} |")
+    harness.emit(args, "encoder", f"study_{args.target.replace(':', '_')}", lines)
+    return rows
+
+
+SMOKE = {"study": dict(target="smoke", levers="base,adapt_x4", smoke_overrides=["--config.adapt.steps_per_epoch=2", "--config.adapt.epochs=2",
+                                        "--config.adapt.decay_epochs=()"])}
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.encoder", description=__doc__.splitlines()[0])
+    sub = harness.measurements(ap)
+    p = sub.add_parser("study", help="R@1 (source only, supervised) against training minutes, per lever")
+    p.add_argument("--target", choices=sorted(TARGETS), default="kitti_bev:05")
+    p.add_argument("--levers", default=",".join(LEVERS), help=f"comma-separated, of {', '.join(LEVERS)}")
+    p.add_argument("--root", default="workdir/encoder_study", help="the levers' workdirs go under ROOT/<target>/")
+    p.add_argument("--override", action="append", help="a further --config.<field>=<value> for every lever")
+    p.set_defaults(run=study, smoke_overrides=[])
+    return ap
+
+
+def main(argv=None):
+    return harness.run_measurement(parser(), "benchmarks.encoder", SMOKE, argv)
+
+
+if __name__ == "__main__":
+    main()
