@@ -117,6 +117,31 @@ def evaluate_lever(workdir: pathlib.Path) -> dict:
     return out
 
 
+def cached_evaluation(workdir: pathlib.Path) -> dict:
+    """:func:`evaluate_lever`, kept in workdir/encoder_eval.json beside the stage markers it was
+    computed from (a lever run again with nothing new to train is not embedded again)."""
+    from geoadapt_jax import atomic
+
+    key = {s: (workdir / "stages" / f"{s}.json").read_text() for s in ("pretrain", "supervised")}
+    path = workdir / "encoder_eval.json"
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached.get("markers") == key:
+            return cached["results"]
+    r = evaluate_lever(workdir)
+    atomic.write_json(path, {"markers": key, "results": r})
+    return r
+
+
+def holdout_recall(workdir: pathlib.Path):
+    """R@1 of the pre-trained model on the source's held-out run (pre-training's validation,
+    workdir/pretrain_val.json), or None without one."""
+    p = workdir / "pretrain_val.json"
+    if not p.exists():
+        return None
+    return float(json.loads(p.read_text())["trained"]["R@1"])
+
+
 def stage_minutes(workdir: pathlib.Path) -> dict:
     """{stage: minutes} from the workdir's stage markers."""
     out = {}
@@ -148,21 +173,22 @@ def study(args) -> list:
         wd = root / name
         print(f"[encoder] {args.target} lever {name}: {what}", flush=True)
         wall = train_lever(config_arg, overrides, wd, root / "base" if reuse else None)
-        r = evaluate_lever(wd)
+        r = cached_evaluation(wd)
         m = stage_minutes(wd)
-        rows.append((name, what, m, wall, r))
+        rows.append((name, what, m, holdout_recall(wd), r))
         print(f"[encoder] {name}: pretrain {m.get('pretrain', 0):.1f} min, supervised {m.get('supervised', 0):.1f} min; "
               f"R@1 source only {r['source_only']['R@1']:.2f}, supervised {r['supervised']['R@1']:.2f}", flush=True)
     lines = [f"Target {args.target} ({config_arg}), supervised bound and source only per lever; minutes of training "
              f"are the stages' wall clock on this CPU.", "",
-             "| lever | what changes | pre-training min | re-training min | training min | source only R@1 | "
-             "supervised R@1 | supervised R@5 | supervised F1max |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, what, m, wall, r in rows:
+             "| lever | what changes | pre-training min | re-training min | training min | source hold-out R@1 | "
+             "source only R@1 | supervised R@1 | supervised R@5 | supervised F1max |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, what, m, hold, r in rows:
         s = r["supervised"]
         f1 = f"{s['F1max']:.3f}" if "F1max" in s else "-"
         lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {m.get('supervised', 0):.1f} | "
-                     f"{m.get('pretrain', 0) + m.get('supervised', 0):.1f} | {r['source_only']['R@1']:.2f} | "
+                     f"{m.get('pretrain', 0) + m.get('supervised', 0):.1f} | "
+                     f"{'-' if hold is None else f'{hold:.2f}'} | {r['source_only']['R@1']:.2f} | "
                      f"{s['R@1']:.2f} | {s['R@5']:.2f} | {f1} |")
     harness.emit(args, "encoder", f"study_{args.target.replace(':', '_')}", lines)
     return rows

@@ -55,7 +55,10 @@ def base_config() -> ml_collections.ConfigDict:
         num_points=4096, sa_centres=(1024, 256, 64), sa_k=(16, 16, 16), sa_radius=(None, None, None),
         sa_mlps=((32, 64), (64, 128), (128, 256)), fp_mlps=((128,), (64,), (32,)), interp_k=3, local_dim=16,
         local_normalize=False, global_mlp=(256,), global_dim=256, global_normalize=False, gem_p_init=3.0,
-        gem_eps=1e-6, coord_scale=10.0, layer_norm=True,
+        gem_eps=1e-6, coord_scale=10.0, layer_norm=True, yaw_invariant=False, global_projection=False,
+        # Encoder options measured in docs/encoder.md (the defaults are the paper's design).
+        global_pool="gem", netvlad_clusters=16, netvlad_dim=64, global_levels=(-1,), sa_conv="pointnet",
+        kp_sigma=0.4,
     ))
     # Per-domain preprocessing (geoadapt_jax.data.PreprocessConfig, a preset plus overrides).
     c.preprocess = ml_collections.ConfigDict(dict(

@@ -4,6 +4,7 @@ A "severe" shift in the paper's sense (urban 64-beam to forest 16-beam), generat
 machine by geoadapt_jax.data.synthetic (deterministic for the seed) the first time it runs.
 
   python -m experiments.run --config=experiments/synthetic_urban_to_forest.py --workdir=workdir/demo
+  python -m experiments.run --config=experiments/synthetic_urban_to_forest.py:quality --workdir=workdir/quality
   python -m experiments.run --config=experiments/synthetic_urban_to_forest.py:smoke --workdir=/tmp/smoke
 
 Expected on a 2-core CPU: see README.md ("Results on the simulated default").
@@ -14,6 +15,24 @@ from __future__ import annotations
 import ml_collections
 
 from experiments.common import base_config, dataset
+
+
+# The quality config: what the encoder study (benchmarks/RESULTS.md, "encoder", docs/encoder.md)
+# found worth its minutes, on top of the demo's. About QUALITY_MINUTES of training on an idle
+# 2-core CPU against the demo's 10.
+QUALITY = dict(
+    adapt=dict(epochs=10, decay_epochs=(8,), steps_per_epoch=240),
+)
+QUALITY_MINUTES = 60
+
+
+def quality(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Lays QUALITY over a demo config (in place; returns it): the same model and worlds, the
+    re-training schedule (GeoAdapt and the supervised bound alike) made longer."""
+    for section, fields in QUALITY.items():
+        c[section].update(fields)
+    c.experiment = c.experiment + "_quality"
+    return c
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -57,7 +76,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # negatives too (pseudo_labels.PseudoLabels.to_pair_labels).
     c.pseudo.update(dict(k=50, negatives="unretrieved"))
 
-    if arg == "smoke":
+    if arg == "quality":
+        quality(c)
+    elif arg == "smoke":
         # Minutes-long end-to-end run of every stage on tiny worlds (used by the test suite).
         c.source.root = c.target.root = "data/synthetic_smoke"
         c.source.generate.update(dict(runs=2, scans_per_run=40))
@@ -78,5 +99,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.eval.update(dict(sgv_top_k=5))
         c.embed_batch = 8
     elif arg:
-        raise ValueError(f"unknown config argument {arg!r}; expected nothing or 'smoke'")
+        raise ValueError(f"unknown config argument {arg!r}; expected nothing, 'quality' or 'smoke'")
     return c

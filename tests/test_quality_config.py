@@ -1,0 +1,47 @@
+"""The quality configs: the demo's config with exactly the fields of QUALITY changed, for the
+simulated forest and the KITTI BEV targets; bad arguments are refused."""
+
+import pytest
+
+from experiments import synthetic_urban_to_forest as forest
+from experiments import synthetic_urban_to_kitti_bev as kitti_bev
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _expected_changes():
+    return {f"{s}.{k}": v for s, fields in forest.QUALITY.items() for k, v in _flat(fields).items()}
+
+
+@pytest.mark.parametrize("make", [lambda q: forest.get_config("quality" if q else None),
+                                  lambda q: kitti_bev.get_config("05,quality" if q else "05"),
+                                  lambda q: kitti_bev.get_config("quality,02" if q else "02")],
+                         ids=["forest", "kitti_bev_05", "kitti_bev_02"])
+def test_quality_changes_only_its_fields(make):
+    demo, quality = _flat(make(False).to_dict()), _flat(make(True).to_dict())
+    changed = {k for k in set(demo) | set(quality) if demo.get(k) != quality.get(k)}
+    expected = _expected_changes()
+    assert changed - {"experiment"} == {k for k in expected if demo.get(k) != expected[k]}
+    assert changed - {"experiment"}, "the quality config changes nothing"
+    for k, v in expected.items():
+        assert quality[k] == (list(v) if isinstance(v, tuple) else v) or quality[k] == v, k
+    assert quality["experiment"] == demo["experiment"] + "_quality"
+
+
+@pytest.mark.parametrize("arg", ["smoke,quality", "05,02", "quality,07", "fast"])
+def test_bad_arguments_are_refused(arg):
+    with pytest.raises(ValueError, match="must be one of"):
+        kitti_bev.get_config(arg)
+
+
+def test_forest_bad_argument_names_the_choices():
+    with pytest.raises(ValueError, match="'quality'"):
+        forest.get_config("qualty")
