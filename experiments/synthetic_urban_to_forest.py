@@ -18,17 +18,16 @@ from experiments.common import base_config, dataset
 
 
 # The quality config: what the encoder study (benchmarks/RESULTS.md, "encoder", docs/encoder.md)
-# found worth its minutes, on top of the demo's. About QUALITY_MINUTES of training on an idle
-# 2-core CPU against the demo's 10.
+# found worth its minutes, on top of the demo's: about 52 minutes for every stage of KITTI 05 on
+# an idle 2-core CPU, of which 37 are the two re-trainings (the demo's: 4).
 QUALITY = dict(
     adapt=dict(epochs=10, decay_epochs=(8,), steps_per_epoch=240),
 )
-QUALITY_MINUTES = 60
 
 
 def quality(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """Lays QUALITY over a demo config (in place; returns it): the same model and worlds, the
-    re-training schedule (GeoAdapt and the supervised bound alike) made longer."""
+    re-training schedule (GeoAdapt and the supervised bound alike) ten times longer."""
     for section, fields in QUALITY.items():
         c[section].update(fields)
     c.experiment = c.experiment + "_quality"
