@@ -31,7 +31,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 
 from benchmarks import harness
 
@@ -70,9 +69,9 @@ def _split(value: str) -> list[str]:
     return [v for v in value.split(",") if v]
 
 
-def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None) -> float:
-    """Runs the pipeline's supervised stage (and pre-training, unless reused) in a subprocess;
-    returns its wall-clock seconds."""
+def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None) -> None:
+    """Runs the pipeline's supervised stage (and pre-training, unless reused) in a subprocess
+    (its minutes are read from the stage markers it writes)."""
     if reuse is not None and not (workdir / "stages" / "pretrain.json").exists():
         # Every output the marker lists (the bundle's files, the validation), then the marker.
         marker = reuse / "stages" / "pretrain.json"
@@ -84,9 +83,7 @@ def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, re
     cmd = [sys.executable, "-m", "experiments.run", f"--config={config_arg}", *overrides,
            "--stages=supervised", f"--workdir={workdir}"]
     print("  $", " ".join(cmd), flush=True)
-    t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
-    return time.perf_counter() - t0
 
 
 def evaluate_lever(workdir: pathlib.Path) -> dict:
@@ -172,7 +169,7 @@ def study(args) -> list:
         overrides = target_overrides + extra + overrides + (list(args.smoke_overrides) if args.smoke else [])
         wd = root / name
         print(f"[encoder] {args.target} lever {name}: {what}", flush=True)
-        wall = train_lever(config_arg, overrides, wd, root / "base" if reuse else None)
+        train_lever(config_arg, overrides, wd, root / "base" if reuse else None)
         r = cached_evaluation(wd)
         m = stage_minutes(wd)
         rows.append((name, what, m, holdout_recall(wd), r))

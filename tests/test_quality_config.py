@@ -45,3 +45,23 @@ def test_bad_arguments_are_refused(arg):
 def test_forest_bad_argument_names_the_choices():
     with pytest.raises(ValueError, match="'quality'"):
         forest.get_config("qualty")
+
+
+def test_documented_flag_reaches_the_quality_config(tmp_path):
+    """`--config=experiments/synthetic_urban_to_kitti_bev.py:05,quality`, the README's command, parsed
+    by the same ml-collections flag experiments/run.py defines: the comma stays in the argument."""
+    import subprocess
+    import sys
+
+    from _paths import REPO_ROOT
+
+    code = ("from absl import flags; from ml_collections import config_flags; import sys\n"
+            "c = config_flags.DEFINE_config_file('config', None, 'x')\n"
+            "flags.FLAGS(sys.argv)\n"
+            "print(c.value.experiment, c.value.adapt.epochs, c.value.adapt.steps_per_epoch)\n")
+    for arg, want in (("05,quality", "synthetic_urban_to_kitti_bev_05_quality 10 240"),
+                      ("05", "synthetic_urban_to_kitti_bev_05 3 80")):
+        res = subprocess.run([sys.executable, "-c", code, f"--config=experiments/synthetic_urban_to_kitti_bev.py:{arg}"],
+                             cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert res.stdout.strip() == want, res.stdout

@@ -116,8 +116,7 @@ def kernel_points() -> jax.Array:
     points and the 8 cube corners, all but the centre at radius 2/3. [15, 3] float32."""
     axes = jnp.concatenate([jnp.eye(3), -jnp.eye(3)])
     corners = jnp.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], jnp.float32) / jnp.sqrt(3.0)
-    return jnp.concatenate([jnp.zeros((1, 3)), axes, corners]).astype(jnp.float32) * jnp.array([1.0] + [2 / 3] * 14,
-                                                                                                jnp.float32)[:, None]
+    return (jnp.concatenate([jnp.zeros((1, 3)), axes, corners]) * (2.0 / 3.0)).astype(jnp.float32)
 
 
 class KPConv(nn.Module):
