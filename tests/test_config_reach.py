@@ -26,6 +26,8 @@ OVERRIDES = {
     "pretrain.steps_per_epoch": 2,
     "gcc.epochs": 2,
     "pseudo.k": 4,
+    "pseudo.alpha_pos_fpr": 0.3,
+    "pseudo.alpha_neg": 0.1,  # the smoke GCC's held-out betas lie below 0.2
     "adapt.steps_per_epoch": 1,
     "eval.sgv_top_k": 3,
     "model.global_dim": 48,
@@ -53,6 +55,10 @@ def overridden(smoke_run, tmp_path_factory):
     proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out
+
+
+def smoke_alpha_pos():
+    return synthetic_urban_to_forest.get_config("smoke").pseudo.alpha_pos
 
 
 def _marker(work, stage):
@@ -86,6 +92,13 @@ def test_each_section_changes_its_stage(overridden):
     with np.load(work / "pseudo_labels.npz") as z:
         assert z["betas"].shape[1] == 4
     assert _marker(work, "pseudo_label")["config"]["pseudo"]["k"] == 4
+    # pseudo.alpha_pos_fpr: the gcc stage calibrates alpha_pos on its held-out pairs and
+    # pseudo-labelling uses that threshold instead of the configured one.
+    cal = json.loads((work / "gcc_val.json").read_text())["calibrated"]
+    assert cal["alpha_pos_fpr"] == 0.3 and cal["fpr"] <= 0.3
+    with np.load(work / "pseudo_labels.npz") as z:
+        assert float(z["alpha_pos"]) == cal["alpha_pos"] != smoke_alpha_pos()
+    assert _marker(work, "pseudo_label")["config"]["pseudo"]["alpha_pos"] == cal["alpha_pos"]
     # adapt: one step an epoch for the supervised bound (and GeoAdapt when it adapts).
     assert [r["steps"] for r in _epoch_ends(work, "supervised")] == [1]
     assert _marker(work, "supervised")["config"]["adapt"]["steps_per_epoch"] == 1

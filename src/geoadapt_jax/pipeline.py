@@ -163,6 +163,30 @@ def gcc_stage(config, run: Run, model_params, model_cfg, source_train, mesh=None
     return gcc_params
 
 
+def _calibrated_pseudo(p, val_path):
+    """The pseudo section with alpha_pos read from the gcc stage's calibration (gcc_val.json,
+    "calibrated") when p.alpha_pos_fpr is set; p itself otherwise."""
+    if p.alpha_pos_fpr is None:
+        return p
+    val = read_json(val_path) or {}
+    # The stage's own calibration, else its operating point at that rate (FPR_GRID).
+    points = [val.get("calibrated")] + list(val.get("operating_points") or [])
+    cal = next((c for c in points if c and float(c["alpha_pos_fpr"]) == float(p.alpha_pos_fpr)), None)
+    if cal is None:
+        seen = (f"alpha_pos_fpr {val['calibrated']['alpha_pos_fpr']}" if val.get("calibrated")
+                else "no calibration")
+        raise ValueError(f"{val_path}: pseudo.alpha_pos_fpr={p.alpha_pos_fpr} needs the gcc stage's calibration at "
+                         f"that rate, found {seen}; re-run the gcc stage with this config")
+    alpha = float(cal["alpha_pos"])
+    if not alpha > p.alpha_neg:
+        raise ValueError(f"{val_path}: alpha_pos calibrated at FPR {p.alpha_pos_fpr} is {alpha:.4f}, not above "
+                         f"alpha_neg {p.alpha_neg}; lower alpha_neg or the rate")
+    tpr = "n/a" if cal.get("tpr") is None else f"{100 * cal['tpr']:.1f}%"
+    _say(f"  alpha_pos {alpha:.4f}, calibrated on the source's held-out pairs: {100 * cal['fpr']:.3f}% of their "
+         f"negatives and {tpr} of their positives reach it")
+    return dataclasses.replace(p, alpha_pos=alpha)
+
+
 def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gcc_cfg, target_view, pre_cfg,
                        mesh=None, section=None):
     """Pseudo-labels of an unlabelled target view; returns ``pseudo_labels.PseudoLabels``.
@@ -183,6 +207,7 @@ def pseudo_label_stage(config, run: Run, model_params, model_cfg, gcc_params, gc
     from geoadapt_jax.train.config import typed_section
 
     p = typed_section(config, "pseudo") if section is None else section
+    p = _calibrated_pseudo(p, run.workdir / "gcc_val.json")
     _say(f"stage pseudo_label: {len(target_view)} unlabelled target clouds, top-{p.k} candidates each")
     faults.point("stage-start:pseudo_label")
     t0 = time.perf_counter()

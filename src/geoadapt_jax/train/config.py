@@ -90,8 +90,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     ),
     # Paper: K = 50, alpha_pos = 0.95, alpha_neg = 0.2. negatives: "listed" (the paper:
     # candidates with beta <= alpha_neg) or "unretrieved" (also every cloud outside an anchor's
-    # top-k; pseudo_labels.PseudoLabels.to_pair_labels).
-    "pseudo": dict(k=50, alpha_pos=0.95, alpha_neg=0.2, pair_chunk=256, negatives="listed"),
+    # top-k; pseudo_labels.PseudoLabels.to_pair_labels). alpha_pos_fpr: None (alpha_pos as
+    # given) or a rate in (0, 1): alpha_pos is then the lowest beta threshold that at most this
+    # fraction of the GCC's held-out source negative pairs reach (the gcc stage computes it,
+    # train.gcc_stage.calibrate_alpha_pos; workdir/gcc_val.json, "calibrated").
+    "pseudo": dict(k=50, alpha_pos=0.95, alpha_neg=0.2, pair_chunk=256, negatives="listed", alpha_pos_fpr=None),
     # Paper: 40 epochs, lr 1e-4, /10 at 25.
     "adapt": dict(
         epochs=40, lr=1e-4, decay_epochs=(25,), decay_factor=0.1, weight_decay=0.0,
@@ -284,13 +287,19 @@ class GCCTrainSection:
 
 @dataclasses.dataclass(frozen=True)
 class PseudoSection:
-    """The "pseudo" section: K, alpha_pos / alpha_neg, pair_chunk, the negatives rule."""
+    """The "pseudo" section: K, alpha_pos / alpha_neg, pair_chunk, the negatives rule, and
+    alpha_pos_fpr (None, or alpha_pos calibrated on the source's held-out pairs)."""
 
     k: int
     alpha_pos: float
     alpha_neg: float
     pair_chunk: int
     negatives: str
+    alpha_pos_fpr: Optional[float] = None
+
+    def __post_init__(self):
+        if self.alpha_pos_fpr is not None and not 0.0 < float(self.alpha_pos_fpr) < 1.0:
+            raise ValueError(f"pseudo.alpha_pos_fpr must be None or a rate in (0, 1), got {self.alpha_pos_fpr!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -94,6 +94,31 @@ def pair_metrics(beta: np.ndarray, labels: np.ndarray, alpha_pos: float = 0.95, 
     }
 
 
+# False-positive rates at which gcc_val.json lists the held-out operating points.
+FPR_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1)
+
+
+def calibrate_alpha_pos(beta: np.ndarray, labels: np.ndarray, fpr: float) -> dict:
+    """The lowest beta threshold that at most ``fpr`` of the negative pairs reach.
+
+    beta [P] and labels [P] (1 = positive) are held-out source pairs. With the negatives' betas
+    sorted descending, n_neg * fpr of them (rounded down) may pass: the threshold is the next
+    float32 above the first one that may not, so ``beta >= alpha_pos`` (the pseudo-label rule)
+    selects at most that many. Returns {"alpha_pos_fpr", "alpha_pos", "fpr", "tpr"} (the rates
+    the threshold reaches on these pairs). Raises ValueError without negatives.
+    """
+    beta = np.asarray(beta, np.float32)
+    y = np.asarray(labels).astype(bool)
+    neg = np.sort(beta[~y])[::-1]
+    if neg.size == 0:
+        raise ValueError("calibrate_alpha_pos: no held-out negative pairs to calibrate on")
+    allowed = int(np.floor(float(fpr) * neg.size))
+    alpha = float(np.nextafter(neg[allowed], np.float32(np.inf))) if allowed < neg.size else float(neg[-1])
+    sel = beta >= np.float32(alpha)
+    return {"alpha_pos_fpr": float(fpr), "alpha_pos": alpha, "fpr": float(np.mean(sel[~y])),
+            "tpr": float(np.mean(sel[y])) if y.any() else None}
+
+
 def _sample_pairs(labels, anchors, per_anchor, rng):
     """Balanced (anchor, partner, label) rows: per anchor up to `per_anchor` positives and as
     many negatives; anchors without both kinds are skipped."""
@@ -321,14 +346,28 @@ def run_gcc_training(config, model_params, model_cfg, source_dataset, workdir: s
 
 
 def _validation(params, gcc_cfg, pseudo, train_prof, val_prof, train_rows, val_rows, k, timings) -> dict:
-    """gcc_val.json: pair_metrics of the trained MLP on the training and held-out rows."""
+    """gcc_val.json: pair_metrics of the trained MLP on the training and held-out rows, the
+    held-out operating points over FPR_GRID and, with pseudo.alpha_pos_fpr, the calibrated
+    alpha_pos (pairs reported at that threshold)."""
     beta_of = jax.jit(lambda p, x: jax.nn.sigmoid(classifier.gcc_logit(p, x, gcc_cfg)))
+    train_beta = np.asarray(beta_of(params, jnp.asarray(train_prof)))
+    val_beta = np.asarray(beta_of(params, jnp.asarray(val_prof))) if val_prof is not None else None
+    has_neg = val_beta is not None and not val_rows[:, 2].astype(bool).all()
+    calibrated = None
+    alpha_pos = pseudo.alpha_pos
+    if pseudo.alpha_pos_fpr is not None:
+        if not has_neg:
+            raise ValueError("gcc stage: pseudo.alpha_pos_fpr calibrates alpha_pos on held-out source negative "
+                             "pairs, but this run holds none out (raise gcc.val_fraction or gcc.max_anchors)")
+        calibrated = calibrate_alpha_pos(val_beta, val_rows[:, 2], float(pseudo.alpha_pos_fpr))
+        alpha_pos = calibrated["alpha_pos"]
     return {
-        "train": pair_metrics(np.asarray(beta_of(params, jnp.asarray(train_prof))), train_rows[:, 2], pseudo.alpha_pos,
-                              pseudo.alpha_neg),
-        "val": (pair_metrics(np.asarray(beta_of(params, jnp.asarray(val_prof))), val_rows[:, 2], pseudo.alpha_pos,
-                             pseudo.alpha_neg) if val_prof is not None else None),
-        "alpha_pos": pseudo.alpha_pos,
+        "train": pair_metrics(train_beta, train_rows[:, 2], alpha_pos, pseudo.alpha_neg),
+        "val": (pair_metrics(val_beta, val_rows[:, 2], alpha_pos, pseudo.alpha_neg) if val_beta is not None else None),
+        "operating_points": ([calibrate_alpha_pos(val_beta, val_rows[:, 2], f) for f in FPR_GRID] if has_neg
+                             else None),
+        "calibrated": calibrated,
+        "alpha_pos": alpha_pos,
         "alpha_neg": pseudo.alpha_neg,
         "candidates": int(k) if gcc_cfg.context == "anchor" else None,
         "gcc_config": dataclasses.asdict(gcc_cfg),
