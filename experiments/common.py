@@ -27,7 +27,8 @@ def dataset(kind: str, root: str, name: str, **args) -> ml_collections.ConfigDic
 # Fields whose default is None ("not set"), with the type a command-line override gives them:
 # ml-collections cannot override a None-valued field, so these are typed placeholders.
 _OPTIONAL = {"steps_per_epoch": int, "val_max_queries": int, "max_anchors": int, "candidates": int,
-             "time_window": float, "alpha_pos_fpr": float}
+             "time_window": float, "alpha_pos_fpr": float,
+             "sgv_num_corr": int}
 
 
 def _section(defaults: dict) -> ml_collections.ConfigDict:

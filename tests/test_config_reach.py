@@ -30,6 +30,7 @@ OVERRIDES = {
     "pseudo.alpha_neg": 0.1,  # the smoke GCC's held-out betas lie below 0.2
     "adapt.steps_per_epoch": 1,
     "eval.sgv_top_k": 3,
+    "eval.sgv_num_corr": 32,  # the smoke GCC's num_corr is 64
     "model.global_dim": 48,
     "preprocess.target.capacity": 20000,
     "augment.translation": 0.005,
@@ -110,6 +111,7 @@ def test_each_section_changes_its_stage(overridden):
     assert _marker(work, "evaluate")["config"]["eval"]["sgv_top_k"] == 3
     report = (work / "report.md").read_text()
     assert "re-ranks the top 3 " in report
+    assert "the first 32 points of the query matched" in report
     # target section: the name in the results.
     results = json.loads((work / "results.json").read_text())
     assert results["target"] == "renamed-target"

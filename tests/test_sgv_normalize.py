@@ -210,6 +210,13 @@ def test_rerank_default_and_bad_options():
         rerank.pair_sgv_scores(x, f[None], np.ones((1, 4), bool), x, f[None], np.ones((1, 4), bool), normalize="l2")
     with pytest.raises(ValueError, match=r"expected feat \[N, C\], got shape \(4,\)"):
         normalize_channels(np.ones(4, np.float32))
+    # eval.sgv_num_corr: None (the GCC's count) or a positive count.
+    from geoadapt_jax.train.config import typed_section
+
+    assert DEFAULTS["eval"]["sgv_num_corr"] is None
+    assert typed_section({"eval": {"sgv_num_corr": 1024}}, "eval").sgv_num_corr == 1024
+    with pytest.raises(ValueError, match="sgv_num_corr must be positive"):
+        typed_section({"eval": {"sgv_num_corr": 0}}, "eval")
 
 
 # ------------------------------------------------------------------------ real KITTI scans

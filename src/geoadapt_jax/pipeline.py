@@ -313,9 +313,10 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
     if e.sgv and "source_only" in emb:
         src = emb["source_only"]
         # SpectralGV's re-ranking: its iterations and feature normalisation, the GCC's d_thr and
-        # correspondence count.
+        # (unless eval.sgv_num_corr says otherwise, at most every point) correspondence count.
+        num_corr = int(gcc_cfg.num_corr) if e.sgv_num_corr is None else min(int(e.sgv_num_corr), src["xyz"].shape[1])
         sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e.sgv_num_iters),
-                   num_corr=int(gcc_cfg.num_corr), normalize=e.sgv_normalize)
+                   num_corr=num_corr, normalize=e.sgv_normalize)
         sgv_note = " " + sgv_description(sgv)
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
             inter_rank, intra_rank = sgv_rank_fns(emb[name]["global"], src, sgv, top1.setdefault(f"{name}_sgv", []))

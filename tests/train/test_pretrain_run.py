@@ -98,3 +98,47 @@ def test_bad_config_fields(dataset, tmp_path):
     cd.preprocess.num_points = 32
     with pytest.raises(ValueError, match="must equal model.num_points"):
         run_pretrain(cd, dataset, None, str(tmp_path))
+
+
+class _CountingBatcher:
+    """len 3; epoch e yields (e, 0), (e, 1), (e, 2)."""
+
+    def __len__(self):
+        return 3
+
+    def epoch(self, e):
+        yield from ((e, i) for i in range(3))
+
+
+def test_repeated_passes_fill_an_epoch():
+    from geoadapt_jax.train.adapt import RepeatedPasses
+
+    rp = RepeatedPasses(_CountingBatcher(), 7)
+    assert len(rp) == 7 and rp.passes == 3
+    assert list(rp.epoch(2)) == [(6, 0), (6, 1), (6, 2), (7, 0), (7, 1), (7, 2), (8, 0)]
+    # Each epoch its own passes, the first pass of epoch 0 the batcher's own epoch 0.
+    assert list(rp.epoch(0))[:3] == list(_CountingBatcher().epoch(0))
+    assert set(rp.epoch(1)).isdisjoint(rp.epoch(2))
+
+    class _Empty(_CountingBatcher):
+        def __len__(self):
+            return 0
+
+    with pytest.raises(ValueError, match="no batch"):
+        RepeatedPasses(_Empty(), 4)
+
+
+def test_fill_epochs_runs_steps_per_epoch(dataset, tmp_path):
+    from geoadapt_jax.data.batching import TupleBatcher
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+    from geoadapt_jax.models import ModelConfig, init_model
+
+    view = dataset.without_poses()
+    labels = mine_pairs(dataset.positions(), 3.0, 20.0)
+    cd = _config(1)
+    one_pass = len(TupleBatcher(view, labels, 2, PreprocessConfig(**cd.preprocess.to_dict())))
+    cd.adapt.update(dict(steps_per_epoch=one_pass + 2, fill_epochs=True, log_every=100))
+    params = init_model(jax.random.key(0), ModelConfig(**cd.model.to_dict()))
+    run_adapt(cd, view, labels, params, str(tmp_path))
+    ends = [r for r in read_metrics(str(tmp_path / "metrics.jsonl")) if r.get("event") == "epoch_end"]
+    assert [r["steps"] for r in ends] == [one_pass + 2]  # one pass alone is two steps short

@@ -99,6 +99,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "adapt": dict(
         epochs=40, lr=1e-4, decay_epochs=(25,), decay_factor=0.1, weight_decay=0.0,
         tuples_per_batch=8, steps_per_epoch=None, margin=0.5, seed=0, keep_checkpoints=3, log_every=10,
+        # fill_epochs: with steps_per_epoch set, an epoch runs that many steps even when the
+        # labels give fewer batches (few pseudo-labelled anchors): the passes over the anchors
+        # repeat, each reshuffled. False: an epoch is one pass (at most steps_per_epoch steps).
+        fill_epochs=False,
     ),
     # protocol: "auto" = inter-sequence over the target's query / database splits when it has
     # two runs or more, intra-sequence (LoGG3D-Net's) when it has one; or name one.
@@ -107,11 +111,13 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # time_window: intra-sequence exclusion in seconds (None: the dataset's, else 30).
     # SGV re-ranking as SpectralGV: top 20, 5 power iterations, each local-feature channel of
     # each cloud L2-normalised over its points before matching (sgv_normalize "channels";
-    # "none" matches the features as given); d_thr and num_corr are the GCC's.
+    # "none" matches the features as given); d_thr is the GCC's, and so is the number of
+    # correspondences unless sgv_num_corr is set (SpectralGV matches every point: set it to the
+    # model's num_points or more for that; each pair then costs about (N / num_corr)^2 times more).
     "eval": dict(
         protocol="auto", radius=3.0, t_pos=3.0, t_neg=20.0, time_window=None,
         sgv=True, sgv_top_k=20, sgv_num_iters=5, sgv_normalize="channels", scancontext=True,
-        scancontext_max_range=80.0,
+        scancontext_max_range=80.0, sgv_num_corr=None,
     ),
 }
 
@@ -309,6 +315,7 @@ class AdaptSection(TripletSchedule):
     seed: int
     keep_checkpoints: int
     log_every: int
+    fill_epochs: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,6 +336,7 @@ class EvalSection:
     sgv_normalize: Optional[str]
     scancontext: bool
     scancontext_max_range: float
+    sgv_num_corr: Optional[int] = None
 
     def __post_init__(self):
         if self.protocol not in ("auto", "inter_sequence", "intra_sequence"):
@@ -337,6 +345,8 @@ class EvalSection:
             raise ValueError(f"eval.sgv_normalize must be 'channels' or 'none', got {self.sgv_normalize!r}")
         bad = [n for n in ("radius", "t_pos", "t_neg", "sgv_top_k", "sgv_num_iters", "scancontext_max_range")
                if not float(getattr(self, n)) > 0]
+        if self.sgv_num_corr is not None and not int(self.sgv_num_corr) >= 1:
+            bad.append("sgv_num_corr")
         if bad or (self.time_window is not None and float(self.time_window) < 0):
             raise ValueError(f"eval: {', '.join(bad) or 'time_window'} must be positive, got "
                              f"{ {n: getattr(self, n) for n in bad or ['time_window']} }")
