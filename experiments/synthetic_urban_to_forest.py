@@ -18,16 +18,22 @@ from experiments.common import base_config, dataset
 
 
 # The quality config: what the encoder study (benchmarks/RESULTS.md, "encoder", docs/encoder.md)
-# found worth its minutes, on top of the demo's: about 52 minutes for every stage of KITTI 05 on
-# an idle 2-core CPU, of which 37 are the two re-trainings (the demo's: 4).
+# found worth its minutes, on top of the demo's: re-training (GeoAdapt and the supervised bound
+# alike) ten times longer; the global head over both set-abstraction levels; alpha_pos from the
+# GCC's held-out source pairs (at most 0.1% of their negatives pass) instead of the fixed 0.95,
+# which means something else for each encoder; SGV re-ranking on every point's correspondence,
+# as SpectralGV matches. About an hour for every stage of KITTI 05 on a 2-core CPU.
 QUALITY = dict(
     adapt=dict(epochs=10, decay_epochs=(8,), steps_per_epoch=240),
+    model=dict(global_levels=(0, 1)),
+    pseudo=dict(alpha_pos_fpr=1e-3),
+    eval=dict(sgv_num_corr=1024),
 )
 
 
 def quality(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """Lays QUALITY over a demo config (in place; returns it): the same model and worlds, the
-    re-training schedule (GeoAdapt and the supervised bound alike) ten times longer."""
+    """Lays QUALITY over a demo config (in place; returns it): the same worlds and pre-training
+    schedule; see QUALITY for what changes."""
     for section, fields in QUALITY.items():
         c[section].update(fields)
     c.experiment = c.experiment + "_quality"
@@ -69,8 +75,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # so 30 epochs instead of 5.
     c.gcc.update(dict(d_thr=1.2, epochs=30, max_anchors=1000, context="anchor"))
     # Three short epochs instead of 40 (the CPU budget), so lr 3e-4 rather than 1e-4; the
-    # supervised bound uses the same schedule.
-    c.adapt.update(dict(epochs=3, decay_epochs=(2,), lr=3e-4, steps_per_epoch=80, margin=0.2))
+    # supervised bound uses the same schedule. An epoch is 80 steps even when few target clouds
+    # are pseudo-labelled (fill_epochs: the passes over them repeat), so GeoAdapt trains as many
+    # steps as the supervised bound.
+    c.adapt.update(dict(epochs=3, decay_epochs=(2,), lr=3e-4, steps_per_epoch=80, margin=0.2, fill_epochs=True))
     # Clouds the descriptor does not even retrieve among an anchor's top 50 count as its
     # negatives too (pseudo_labels.PseudoLabels.to_pair_labels).
     c.pseudo.update(dict(k=50, negatives="unretrieved"))
