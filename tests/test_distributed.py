@@ -266,10 +266,11 @@ def _run_steps(step, state, batches, mesh):
     return jax.device_get(state), jax.device_get(ms)
 
 
-def _assert_params_close(got, want, lr):
-    """float32 agreement of params after Adam steps: Adam turns a gradient that is ~0 (noise-
-    dominated) into an update of up to lr either way, so a few elements may sit outside rtol
-    1e-5 (+ 2 % of an update); all but 1 % must not, and none by more than two updates."""
+def _assert_params_close(got, want, lr, steps: int = 2):
+    """float32 agreement of params after ``steps`` Adam steps: Adam turns a gradient that is ~0
+    (noise-dominated) into an update of up to lr either way, so a few elements may sit outside
+    rtol 1e-5 (+ 2 % of an update); all but 1 % must not, and none by more than one update a
+    step."""
     off, total, worst = 0, 0, 0.0
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         a, b = np.asarray(a), np.asarray(b)
@@ -277,7 +278,7 @@ def _assert_params_close(got, want, lr):
         total += a.size
         worst = max(worst, float(np.max(np.abs(a - b))))
     assert off <= 0.01 * total, (off, total)
-    assert worst <= 2 * lr, worst
+    assert worst <= steps * lr, worst
 
 
 # The paper's learning rates (pre-training 1e-3, re-training 1e-4): Adam normalises each update,
@@ -317,7 +318,10 @@ def _check_data_parallel(cpu_devices, step_cfg, opt, keys, *, check_mesh_of_one)
         inv = np.argsort(perm)
         reordered = [dict(r, pairs=inv[b["pairs"]].astype(np.int32)) for r, b in zip(reordered, batches)]
     noise = dev(_run_steps(step, fresh(), [jax.tree.map(jnp.asarray, b) for b in reordered], None)[0].params)
-    assert dev(dp.params) <= 3 * noise + 1e-7, (dev(dp.params), noise)
+    # Sums split over devices round in yet another order, which the reordering on one device
+    # does not always reach (on AVX-512 CPUs it stays near 1e-7): the floor is at least 2 % of
+    # an Adam update, still 50x below what a step that is wrong on the mesh would move.
+    assert dev(dp.params) <= max(3 * noise, 0.02 * opt.lr), (dev(dp.params), noise)
     _assert_params_close(dp.params, ref.params, opt.lr)
     # Step 1 sees identical params: loss and gradient norm agree to float32 rounding (the
     # triplet distances of near-identical anchor / positive descriptors cancel, hence atol).
@@ -366,4 +370,4 @@ def test_run_epochs_with_mesh_matches_and_resumes(cpu_devices, tmp_path):
     dp = run_epochs(workdir=str(tmp_path / "mesh"), state=fresh(), epochs=2, mesh=mesh, **common)
     assert int(dp.step) == int(ref.step) == 4
     assert len(jax.tree.leaves(dp.params)[0].sharding.device_set) == 4  # still replicated on the mesh
-    _assert_params_close(jax.device_get(dp.params), jax.device_get(ref.params), ADAPT_OPT.lr)
+    _assert_params_close(jax.device_get(dp.params), jax.device_get(ref.params), ADAPT_OPT.lr, steps=4)
