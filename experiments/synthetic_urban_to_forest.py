@@ -22,7 +22,7 @@ from experiments.common import base_config, dataset
 # alike) ten times longer; the global head over both set-abstraction levels; alpha_pos from the
 # GCC's held-out source pairs (at most 0.1% of their negatives pass) instead of the fixed 0.95,
 # which means something else for each encoder; SGV re-ranking on every point's correspondence,
-# as SpectralGV matches. About an hour for every stage of KITTI 05 on a 2-core CPU.
+# as SpectralGV matches. 78 minutes for every stage of KITTI 05 on a busy 2-core CPU.
 QUALITY = dict(
     adapt=dict(epochs=10, decay_epochs=(8,), steps_per_epoch=240),
     model=dict(global_levels=(0, 1)),
