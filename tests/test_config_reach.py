@@ -29,6 +29,7 @@ OVERRIDES = {
     "pseudo.alpha_pos_fpr": 0.3,
     "pseudo.alpha_neg": 0.1,  # the smoke GCC's held-out betas lie below 0.2
     "adapt.steps_per_epoch": 1,
+    "adapt.fill_epochs": False,  # the demo's (and smoke's) True, as benchmarks/results/demo.md turns it off
     "eval.sgv_top_k": 3,
     "eval.sgv_num_corr": 32,  # the smoke GCC's num_corr is 64
     "model.global_dim": 48,
@@ -107,6 +108,9 @@ def test_each_section_changes_its_stage(overridden):
     from geoadapt_jax.train import read_checkpoint_meta
 
     assert read_checkpoint_meta(work / "checkpoints" / "supervised")["preprocess"]["capacity"] == 20000
+    # adapt.fill_epochs: the section the re-training ran with (tests/train/test_pretrain_run.py
+    # checks what it does to the steps).
+    assert read_checkpoint_meta(work / "checkpoints" / "supervised")["adapt"]["fill_epochs"] is False
     # eval: the re-ranking depth, recorded and stated in the report's protocol.
     assert _marker(work, "evaluate")["config"]["eval"]["sgv_top_k"] == 3
     report = (work / "report.md").read_text()
