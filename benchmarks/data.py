@@ -2,7 +2,7 @@
 
     .venv/bin/python -m benchmarks.data voxel-pad [--repeats 10] [--capacity 32768] [--voxels 0.1,0.5] [--write]
     .venv/bin/python -m benchmarks.data loading [--real ../shared/data/real] [--epochs 6] [--step-ms MS]
-        [--backend host|jax] [--write]
+        [--backend host|jax] [--cache-mb MB] [--write]
     .venv/bin/python -m benchmarks.data synthetic [--no-demo] [--out DIR] [--write]
     ... --smoke                                   # the smallest sizes (checks that it runs)
 
@@ -22,6 +22,8 @@ in one run (ratios are what to compare; the machine is shared and noisy):
   serial    batches consumed by a simulated train step of --step-ms (sleep: releases the GIL
             like a device step does), all on one thread
   prefetch  the same through Prefetcher(depth=2): loading overlaps the step
+  cached    (--cache-mb > 0) the batches line again inside data.cache.caching, after one epoch
+            has filled the cache: what every later epoch of a run costs (same batches)
 and the peak resident memory of the process. The model's training-step rate (clouds/s) can be
 set against the "batches" line: loading keeps up if its scans/s exceeds the step's clouds/s.
 
@@ -175,6 +177,17 @@ def loading(args):
         for e in range(start, start + args.epochs):
             yield from batcher.epoch(e)
 
+    cached = None
+    if args.cache_mb > 0:
+        from geoadapt_jax.data.cache import ReducedCache, caching
+
+        with caching(ReducedCache(int(args.cache_mb * 2**20))) as cache:
+            run(1, 300)  # fills the cache (every scan of the epoch)
+            t0 = time.perf_counter()
+            run(args.epochs, 301)
+            dt_c = time.perf_counter() - t0
+            st = cache.stats()
+        cached = (args.epochs * per_epoch / dt_c, dt_c / (args.epochs * len(batcher)) * 1e3, st)
     serial = consume(epochs_iter(100))
     prefetched = consume(Prefetcher(epochs_iter(200), depth=2))
     ideal = 1e3 * b / max(step_ms, batch_ms)
@@ -186,6 +199,11 @@ def loading(args):
         (f"Prefetcher(depth=2), + {step_ms:.1f} ms step", prefetched, f"{prefetched / serial:.2f}x vs serial"),
         ("ideal overlap bound", ideal, f"{ideal / serial:.2f}x"),
     ]
+    if cached is not None:
+        rate, ms, st = cached
+        rows.insert(2, ("batches, reduced-cloud cache filled (data.cache)", rate,
+                        f"{ms:.1f} ms/batch, {rate / batch_rate:.2f}x the batches line; {st['clouds']} clouds, "
+                        f"{st['bytes'] / 2**20:.1f} MiB kept"))
     print(f"first epoch (compile): {compile_s:.1f} s")
     lines = ["| measurement | scans/s | note |", "|---|---|---|"]
     lines += [f"| {name} | {rate:.1f} | {note} |" for name, rate, note in rows]
@@ -282,6 +300,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--num-points", type=int, default=4096)
     p.add_argument("--step-ms", type=float, default=None, help="simulated step; default = measured batch time")
     p.add_argument("--backend", default="host", choices=("host", "jax"), help="PreprocessConfig.backend")
+    p.add_argument("--cache-mb", type=float, default=0.0,
+                   help="also time the batches through a reduced-cloud cache of this many MiB (data.cache)")
     p.set_defaults(run=loading)
     p = sub.add_parser("synthetic", help="synthetic generation and the culling speed-up")
     p.add_argument("--no-demo", action="store_true")
@@ -295,7 +315,7 @@ def parser() -> argparse.ArgumentParser:
 # The smallest sizes of each measurement (--smoke: checks that it runs, measures nothing).
 SMOKE = {
     "voxel-pad": dict(repeats=1, capacity=4096, voxels="0.5"),
-    "loading": dict(epochs=1, num_points=1024, voxel=0.5, step_ms=0.0),
+    "loading": dict(epochs=1, num_points=1024, voxel=0.5, step_ms=0.0, cache_mb=64.0),
     "synthetic": dict(no_demo=True, scans=1, roles="target"),
 }
 

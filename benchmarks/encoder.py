@@ -3,6 +3,7 @@ schedule at a time, on a real or simulated target.
 
   .venv/bin/python -m benchmarks.encoder study --target kitti_bev:05 --levers base,adapt_x10,netvlad
   .venv/bin/python -m benchmarks.encoder study --target kitti_bev:05 --root /tmp/encoder --write
+  .venv/bin/python -m benchmarks.encoder study --target forest --with-adapt   # GeoAdapt per lever too
   .venv/bin/python -m benchmarks.encoder study --smoke         # the :smoke config, two levers (checks that it runs)
 
 Each lever is a set of `--config.` overrides of the target's experiment config (LEVERS). For
@@ -13,9 +14,12 @@ on the target at all); a lever that changes neither the model nor pre-training r
 "base" lever's pre-trained model (its bundle and stage marker are copied, so that stage is
 not run again). The bundles the stages wrote are then evaluated here as the evaluate stage
 evaluates them (the target's protocol, `eval.analysis.evaluate_method`): "source only" (the
-pre-trained model) and "supervised". Training minutes are the stages' own wall-clock seconds
-from their markers (`stages/<stage>.json`), on this machine's cores; a reused pre-training
-counts with its own minutes.
+pre-trained model) and "supervised". With ``--with-adapt`` each lever also runs the GCC,
+pseudo-labelling and GeoAdapt stages (`--stages=gcc,pseudo_label,adapt,supervised`) and the
+table gains GeoAdapt's R@1 and those stages' minutes: what the lever is worth to the method, not
+only to the encoder. Training minutes are the stages' own wall-clock seconds from their markers
+(`stages/<stage>.json`), on this machine's cores; a reused pre-training counts with its own
+minutes.
 
 Targets: ``kitti_bev:05`` / ``kitti_bev:02`` (experiments/synthetic_urban_to_kitti_bev.py,
 with the version-1 simulated source as in the README's real-target table), ``forest``
@@ -69,9 +73,10 @@ def _split(value: str) -> list[str]:
     return [v for v in value.split(",") if v]
 
 
-def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None) -> None:
-    """Runs the pipeline's supervised stage (and pre-training, unless reused) in a subprocess
-    (its minutes are read from the stage markers it writes)."""
+def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None,
+                stages: str = "supervised") -> None:
+    """Runs the pipeline's `stages` (and pre-training, unless reused) in a subprocess (their
+    minutes are read from the stage markers it writes)."""
     if reuse is not None and not (workdir / "stages" / "pretrain.json").exists():
         # Every output the marker lists (the bundle's files, the validation), then the marker.
         marker = reuse / "stages" / "pretrain.json"
@@ -81,15 +86,15 @@ def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, re
         (workdir / "stages").mkdir(parents=True, exist_ok=True)
         shutil.copy2(marker, workdir / "stages" / "pretrain.json")
     cmd = [sys.executable, "-m", "experiments.run", f"--config={config_arg}", *overrides,
-           "--stages=supervised", f"--workdir={workdir}"]
+           f"--stages={stages}", f"--workdir={workdir}"]
     print("  $", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 
 
 def evaluate_lever(workdir: pathlib.Path) -> dict:
-    """The workdir's source-only and supervised bundles on the target's protocol, as the
-    evaluate stage computes them (under the experiment config the run wrote, config.json):
-    {"source_only": {...}, "supervised": {...}}."""
+    """The workdir's source-only, supervised and (where the adapt stage ran) GeoAdapt bundles on
+    the target's protocol, as the evaluate stage computes them (under the experiment config the
+    run wrote, config.json): {"source_only": {...}, "supervised": {...}[, "geoadapt": {...}]}."""
     import ml_collections
 
     from geoadapt_jax import pipeline
@@ -104,7 +109,9 @@ def evaluate_lever(workdir: pathlib.Path) -> dict:
     proto = pipeline.eval_protocol(target, typed_section(config, "eval"))
     model_cfg, pre, _ = pipeline.model_configs(config)
     out = {}
-    for method, stage in (("source_only", "pretrain"), ("supervised", "supervised")):
+    for method, stage in (("source_only", "pretrain"), ("supervised", "supervised"), ("geoadapt", "adapt")):
+        if stage == "adapt" and not (workdir / "stages" / "adapt.json").exists():
+            continue
         b = load_bundle(workdir / "bundles" / stage)
         emb = embed_clouds(b.params, model_cfg, target, proto.rows, pre["target"], batch_size=int(config.embed_batch),
                            seed=int(config.seed), with_local=False, keep_clouds=False)
@@ -119,7 +126,8 @@ def cached_evaluation(workdir: pathlib.Path) -> dict:
     computed from (a lever run again with nothing new to train is not embedded again)."""
     from geoadapt_jax import atomic
 
-    key = {s: (workdir / "stages" / f"{s}.json").read_text() for s in ("pretrain", "supervised")}
+    key = {s: (workdir / "stages" / f"{s}.json").read_text() for s in ("pretrain", "supervised", "adapt")
+           if s != "adapt" or (workdir / "stages" / "adapt.json").exists()}
     path = workdir / "encoder_eval.json"
     if path.exists():
         cached = json.loads(path.read_text())
@@ -142,7 +150,7 @@ def holdout_recall(workdir: pathlib.Path):
 def stage_minutes(workdir: pathlib.Path) -> dict:
     """{stage: minutes} from the workdir's stage markers."""
     out = {}
-    for stage in ("pretrain", "supervised"):
+    for stage in ("pretrain", "gcc", "pseudo_label", "adapt", "supervised"):
         p = workdir / "stages" / f"{stage}.json"
         if p.exists():
             out[stage] = float(json.loads(p.read_text())["seconds"]) / 60.0
@@ -169,29 +177,46 @@ def study(args) -> list:
         overrides = target_overrides + extra + overrides + (list(args.smoke_overrides) if args.smoke else [])
         wd = root / name
         print(f"[encoder] {args.target} lever {name}: {what}", flush=True)
-        train_lever(config_arg, overrides, wd, root / "base" if reuse else None)
+        stages = "gcc,pseudo_label,adapt,supervised" if args.with_adapt else "supervised"
+        train_lever(config_arg, overrides, wd, root / "base" if reuse else None, stages)
         r = cached_evaluation(wd)
         m = stage_minutes(wd)
         rows.append((name, what, m, holdout_recall(wd), r))
+        ga = f", GeoAdapt {r['geoadapt']['R@1']:.2f}" if "geoadapt" in r else ""
         print(f"[encoder] {name}: pretrain {m.get('pretrain', 0):.1f} min, supervised {m.get('supervised', 0):.1f} min; "
-              f"R@1 source only {r['source_only']['R@1']:.2f}, supervised {r['supervised']['R@1']:.2f}", flush=True)
-    lines = [f"Target {args.target} ({config_arg}), supervised bound and source only per lever; minutes of training "
-             f"are the stages' wall clock on this CPU.", "",
-             "| lever | what changes | pre-training min | re-training min | training min | source hold-out R@1 | "
-             "source only R@1 | supervised R@1 | supervised R@5 | supervised F1max |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              f"R@1 source only {r['source_only']['R@1']:.2f}, supervised {r['supervised']['R@1']:.2f}{ga}", flush=True)
+    lines = [f"Target {args.target} ({config_arg}), supervised bound and source only per lever"
+             f"{', and GeoAdapt' if args.with_adapt else ''}; minutes of training are the stages' wall clock on this CPU.",
+             ""]
+    if args.with_adapt:
+        lines += ["| lever | what changes | pre-training min | GCC + pseudo-labels + GeoAdapt min | supervised min | "
+                  "source hold-out R@1 | source only R@1 | GeoAdapt R@1 (R@5) | supervised R@1 (R@5) |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    else:
+        lines += ["| lever | what changes | pre-training min | re-training min | training min | source hold-out R@1 | "
+                  "source only R@1 | supervised R@1 | supervised R@5 | supervised F1max |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, what, m, hold, r in rows:
         s = r["supervised"]
+        h = '-' if hold is None else f'{hold:.2f}'
+        if args.with_adapt:
+            g = r.get("geoadapt")
+            ga = "skipped" if g is None else f"{g['R@1']:.2f} ({g['R@5']:.2f})"
+            mid = m.get("gcc", 0) + m.get("pseudo_label", 0) + m.get("adapt", 0)
+            lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {mid:.1f} | {m.get('supervised', 0):.1f} | "
+                         f"{h} | {r['source_only']['R@1']:.2f} | {ga} | {s['R@1']:.2f} ({s['R@5']:.2f}) |")
+            continue
         f1 = f"{s['F1max']:.3f}" if "F1max" in s else "-"
         lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {m.get('supervised', 0):.1f} | "
                      f"{m.get('pretrain', 0) + m.get('supervised', 0):.1f} | "
-                     f"{'-' if hold is None else f'{hold:.2f}'} | {r['source_only']['R@1']:.2f} | "
+                     f"{h} | {r['source_only']['R@1']:.2f} | "
                      f"{s['R@1']:.2f} | {s['R@5']:.2f} | {f1} |")
-    harness.emit(args, "encoder", f"study_{args.target.replace(':', '_')}", lines)
+    name = f"study_{args.target.replace(':', '_')}{'_adapt' if args.with_adapt else ''}"
+    harness.emit(args, "encoder", name, lines)
     return rows
 
 
-SMOKE = {"study": dict(target="smoke", levers="base,adapt_x4", smoke_overrides=["--config.adapt.steps_per_epoch=2", "--config.adapt.epochs=2",
+SMOKE = {"study": dict(target="smoke", levers="base,adapt_x4", with_adapt=True, smoke_overrides=["--config.adapt.steps_per_epoch=2", "--config.adapt.epochs=2",
                                         "--config.adapt.decay_epochs=()"])}
 
 
@@ -203,6 +228,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--levers", default=",".join(LEVERS), help=f"comma-separated, of {', '.join(LEVERS)}")
     p.add_argument("--root", default="workdir/encoder_study", help="the levers' workdirs go under ROOT/<target>/")
     p.add_argument("--override", action="append", help="a further --config.<field>=<value> for every lever")
+    p.add_argument("--with-adapt", action="store_true",
+                   help="also run the GCC, pseudo-labels and GeoAdapt per lever, and report GeoAdapt's R@1")
     p.set_defaults(run=study, smoke_overrides=[])
     return ap
 

@@ -48,6 +48,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.seed = 0
     c.stages = "pretrain,gcc,pseudo_label,adapt,supervised,evaluate"
     c.embed_batch = 16
+    # MiB of reduced clouds (range crop + voxel grid, deterministic) kept for reuse between
+    # epochs and stages (geoadapt_jax.data.cache; results are the same with 0, which switches it off).
+    c.preprocess_cache_mb = 1024
     c.source = dataset("kitti", "", "KITTI")
     c.target = dataset("wild_places", "", "Wild-Places")
 

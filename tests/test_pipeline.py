@@ -89,3 +89,22 @@ def test_unknown_stage_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown stages"):
         pipeline.run_experiment(_smoke(tmp_path), tmp_path / "w", stages=["pretrain", "fly"])
     assert not (tmp_path / "data").exists()  # rejected before generating anything
+
+
+def test_preprocess_cache_changes_no_result(smoke_run, tmp_path, capsys):
+    # The shared smoke run reads through the default cache; the same stages without it must give
+    # the same pseudo-labels bit for bit (pre-training, the GCC and the target embedding included).
+    c, work, _ = smoke_run
+    assert c.preprocess_cache_mb > 0
+    off = c.copy_and_resolve_references()
+    off.preprocess_cache_mb = 0
+    capsys.readouterr()
+    pipeline.run_experiment(off, tmp_path / "w", stages=["pretrain", "gcc", "pseudo_label"])
+    assert "preprocessing cache" not in capsys.readouterr().out
+    with np.load(work / "pseudo_labels.npz") as a, np.load(tmp_path / "w" / "pseudo_labels.npz") as b:
+        assert set(a.files) == set(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    off.preprocess_cache_mb = -1
+    with pytest.raises(ValueError, match="preprocess_cache_mb must be >= 0"):
+        pipeline.run_experiment(off, tmp_path / "w2", stages=["pretrain"])

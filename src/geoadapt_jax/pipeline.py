@@ -454,8 +454,25 @@ def run_experiment(config, workdir, stages: Sequence[str] | None = None) -> dict
 
     mesh = distributed.make_mesh() if jax.device_count() > 1 and config.distributed.get("data_parallel", True) else None
     # One writer per workdir: a second run on it stops here, naming the process that holds it.
-    with Run(workdir, lock=distributed.is_main_process()) as run:
-        return _run_stages(config, run, stages, mesh)
+    with Run(workdir, lock=distributed.is_main_process()) as run, preprocess_cache(config) as cache:
+        results = _run_stages(config, run, stages, mesh)
+        if cache is not None and cache.hits:
+            st = cache.stats()
+            _say(f"preprocessing cache: {st['hits']} of {st['hits'] + st['misses']} clouds reused, "
+                 f"{st['clouds']} kept ({st['bytes'] / 2**20:.0f} MiB), {st['evicted']} evicted")
+        return results
+
+
+def preprocess_cache(config):
+    """The run's cache of reduced clouds (``data.cache``), ``config.preprocess_cache_mb`` MiB
+    (0: none), as a context manager that makes it the loaders' cache for the run."""
+    from geoadapt_jax.data import cache as dc
+
+    mb = config.get("preprocess_cache_mb", 0)
+    mb = 0 if mb is None else float(mb)
+    if mb < 0:
+        raise ValueError(f"preprocess_cache_mb must be >= 0 (MiB; 0 switches the cache off), got {mb}")
+    return dc.caching(dc.ReducedCache(int(mb * 2**20)) if mb > 0 else None)
 
 
 def _run_stages(config, run: Run, stages: Sequence[str], mesh) -> dict | None:

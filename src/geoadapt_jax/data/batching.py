@@ -1,8 +1,9 @@
 """Batches for training and for embedding: tuple batches, background prefetch, eval loader.
 
 ``TupleBatcher`` streams training batches in the shared format (below) from disk: each batch
-reads its 3T scans, preprocesses them in one jitted call and augments them in another. Nothing
-is cached, so memory stays at a few batches whatever the dataset size.
+reads its 3T scans, preprocesses them in one jitted call and augments them in another. Only the
+deterministic part of preprocessing is ever cached, and only inside ``data.cache.caching`` (a
+byte-bounded cache the pipeline opens; the batches are the same with it or without).
 
     batch = {"xyz": [B, N, 3] float32 (jax), "mask": [B, N] bool (jax),
              "pos_mask": [B, B] bool, "neg_mask": [B, B] bool, "pairs": [T, 2] int32,
@@ -34,6 +35,7 @@ import jax
 import numpy as np
 
 from geoadapt_jax.data.augment import AugmentConfig, augment_batch
+from geoadapt_jax.data.cache import load_reduced
 from geoadapt_jax.data.mining import PairLabels
 from geoadapt_jax.data.preprocess import PreprocessConfig, preprocess_batch
 
@@ -131,8 +133,8 @@ class TupleBatcher:
     def _batch(self, rows: np.ndarray, key) -> dict:
         t = self.tuples_per_batch
         k_pre, k_aug = jax.random.split(key)
-        scans = [self.dataset.load(i) for i in rows]
-        xyz, mask = preprocess_batch(scans, self.preprocess, k_pre)
+        scans, reduced = load_reduced(self.dataset, rows, self.preprocess)
+        xyz, mask = preprocess_batch(scans, self.preprocess, k_pre, reduced=reduced)
         if self.augment is not None:
             xyz, mask = augment_batch(k_aug, xyz, mask, self.augment)
         pos_mask = self.labels.pos_mask(rows)
@@ -265,9 +267,12 @@ def iterate_clouds(dataset, indices, cfg: PreprocessConfig, batch_size: int, see
     for start in range(0, idx.size, batch_size):
         rows = idx[start : start + batch_size]
         n = rows.size
-        scans = [dataset.load(i) for i in rows] + [empty] * (batch_size - n)
+        scans, reduced = load_reduced(dataset, rows, cfg)
+        scans += [empty] * (batch_size - n)
+        if reduced is not None:
+            reduced += [None] * (batch_size - n)
         ids = np.concatenate([rows, np.zeros(batch_size - n, np.int64)])
-        xyz, mask = preprocess_batch(scans, cfg, key, ids=ids)
+        xyz, mask = preprocess_batch(scans, cfg, key, ids=ids, reduced=reduced)
         valid = np.arange(batch_size) < n
         _warn_empty(dataset, rows, np.asarray(mask)[:n], cfg)
         yield {

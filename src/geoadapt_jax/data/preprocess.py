@@ -37,7 +37,8 @@ import numpy as np
 
 from geoadapt_jax.ops import pad_points, range_crop, sample_or_pad, voxel_downsample
 
-__all__ = ["PreprocessConfig", "pad_raw", "preprocess_batch", "preprocess_scan", "voxel_downsample_np"]
+__all__ = ["PreprocessConfig", "host_finish", "host_reduce", "pad_raw", "preprocess_batch", "preprocess_scan",
+           "voxel_downsample_np"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,21 +177,25 @@ def voxel_downsample_np(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
     return (out / counts[:, None]).astype(np.float32)
 
 
-def _host_one(points: np.ndarray, cfg: PreprocessConfig, key) -> tuple[np.ndarray, np.ndarray]:
-    pts = np.asarray(points, np.float32)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"preprocess: points must be [n, 3|4], got shape {pts.shape}")
-    pts = pts[:, :3]
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    rng = None
-    if pts.shape[0] > cfg.capacity:  # same contract as the jax path: cap the raw buffer first
-        rng = _host_rng(key)
-        pts = pts[np.sort(rng.choice(pts.shape[0], cfg.capacity, replace=False))]
-    r = np.linalg.norm(pts, axis=1)
-    pts = pts[(r >= cfg.min_range) & (r <= cfg.max_range)]
-    if cfg.voxel_size > 0:
-        pts = voxel_downsample_np(pts, cfg.voxel_size)
-    n = cfg.num_points
+def host_reduce(points: np.ndarray, cfg: PreprocessConfig) -> np.ndarray | None:
+    """The deterministic part of host preprocessing: [m, 3] float32 finite points within
+    min_range..max_range, voxel-downsampled; None when the scan has more finite points than
+    ``capacity`` (its random cap to the buffer comes first, so there is nothing key-free to keep).
+
+    ``host_finish(host_reduce(p, cfg), cfg, key)`` equals ``preprocess_scan(p, cfg, key)`` with the
+    host backend whenever the first is not None (tests/data/test_preprocess_cache.py).
+    """
+    pts = _host_points(points)
+    if pts.shape[0] > cfg.capacity:
+        return None
+    return _host_crop_voxel(pts, cfg)
+
+
+def host_finish(reduced: np.ndarray, cfg: PreprocessConfig, key, rng=None) -> tuple[np.ndarray, np.ndarray]:
+    """The random part of host preprocessing: reduced points [m, 3] (from `host_reduce`) ->
+    (xyz [num_points, 3] float32, mask [num_points] bool), a subsample of num_points drawn with
+    `key` when m > num_points, zero-padded otherwise."""
+    pts, n = reduced, cfg.num_points
     if pts.shape[0] > n:
         rng = rng or _host_rng(key)
         pts = pts[np.sort(rng.choice(pts.shape[0], n, replace=False))]
@@ -199,6 +204,33 @@ def _host_one(points: np.ndarray, cfg: PreprocessConfig, key) -> tuple[np.ndarra
     xyz[: pts.shape[0]] = pts
     mask[: pts.shape[0]] = True
     return xyz, mask
+
+
+def _host_points(points) -> np.ndarray:
+    pts = np.asarray(points, np.float32)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"preprocess: points must be [n, 3|4], got shape {pts.shape}")
+    pts = pts[:, :3]
+    return pts[np.isfinite(pts).all(axis=1)]
+
+
+def _host_crop_voxel(pts: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    r = np.linalg.norm(pts, axis=1)
+    pts = pts[(r >= cfg.min_range) & (r <= cfg.max_range)]
+    if cfg.voxel_size > 0:
+        pts = voxel_downsample_np(pts, cfg.voxel_size)
+    return pts
+
+
+def _host_one(points: np.ndarray, cfg: PreprocessConfig, key, reduced: np.ndarray | None = None):
+    if reduced is not None:
+        return host_finish(reduced, cfg, key)
+    pts = _host_points(points)
+    rng = None
+    if pts.shape[0] > cfg.capacity:  # same contract as the jax path: cap the raw buffer first
+        rng = _host_rng(key)
+        pts = pts[np.sort(rng.choice(pts.shape[0], cfg.capacity, replace=False))]
+    return host_finish(_host_crop_voxel(pts, cfg), cfg, key, rng)
 
 
 def preprocess_scan(points: np.ndarray, cfg: PreprocessConfig, key=0) -> tuple[jax.Array, jax.Array]:
@@ -222,21 +254,29 @@ def preprocess_scan(points: np.ndarray, cfg: PreprocessConfig, key=0) -> tuple[j
 
 
 def preprocess_batch(
-    scans: Sequence[np.ndarray], cfg: PreprocessConfig, key=0, ids: Sequence[int] | None = None
+    scans: Sequence[np.ndarray], cfg: PreprocessConfig, key=0, ids: Sequence[int] | None = None,
+    reduced: Sequence[np.ndarray | None] | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """A list of raw scans -> ([B, num_points, 3], [B, num_points]) in one jitted call.
 
     Row i uses the key ``fold_in(key, ids[i])`` (ids default 0..B-1), so it equals
     ``preprocess_scan(scans[i], cfg, fold_in(key, ids[i]))``: a cloud's result does not depend
     on which batch it travels in when ids are dataset indices.
+
+    reduced: optional, one entry per scan: `host_reduce(scans[i], cfg)` computed earlier (a
+      cache's), or None to compute it; the host backend only. Where an entry is given, its scan
+      is not read (it may be None).
     """
+    if reduced is not None and cfg.backend != "host":
+        raise ValueError(f"preprocess_batch: reduced clouds are for the host backend, the config's is {cfg.backend!r}")
     key = _as_key(key)
     ids = np.arange(len(scans)) if ids is None else np.asarray(ids, np.int64)
     if len(ids) != len(scans) or len(scans) == 0:
         raise ValueError(f"preprocess_batch: need >= 1 scan and one id per scan, got {len(scans)} scans, {len(ids)} ids")
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(ids, jnp.uint32))
     if cfg.backend == "host":
-        rows = [_host_one(s, cfg, keys[i]) for i, s in enumerate(scans)]
+        red = [None] * len(scans) if reduced is None else list(reduced)
+        rows = [_host_one(s, cfg, keys[i], red[i]) for i, s in enumerate(scans)]
         return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
     pads, masks = [], []
     for i, s in enumerate(scans):
