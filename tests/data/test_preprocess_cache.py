@@ -133,3 +133,5 @@ def test_uncached_paths(toy):
     assert r is None
     with pytest.raises(ValueError, match="host backend"):
         preprocess_batch([toy.load(0)], dataclasses.replace(CFG, backend="jax"), 0, reduced=[None])
+    with pytest.raises(ValueError, match="one per scan"):
+        preprocess_batch([toy.load(0), toy.load(1)], CFG, 0, reduced=[None])

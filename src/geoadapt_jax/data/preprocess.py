@@ -276,6 +276,8 @@ def preprocess_batch(
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(ids, jnp.uint32))
     if cfg.backend == "host":
         red = [None] * len(scans) if reduced is None else list(reduced)
+        if len(red) != len(scans):
+            raise ValueError(f"preprocess_batch: {len(red)} reduced entries for {len(scans)} scans (expected one per scan)")
         rows = [_host_one(s, cfg, keys[i], red[i]) for i, s in enumerate(scans)]
         return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
     pads, masks = [], []
