@@ -147,6 +147,26 @@ def holdout_recall(workdir: pathlib.Path):
     return float(json.loads(p.read_text())["trained"]["R@1"])
 
 
+def pseudo_label_quality(workdir: pathlib.Path):
+    """(anchors, fraction of pseudo-positives within the protocol's radius of their anchor) of the
+    workdir's pseudo-labels against the target's ground truth (a diagnostic, read after every
+    stage), or None without pseudo-labels."""
+    import ml_collections
+
+    from geoadapt_jax import pseudo_labels as pl
+    from geoadapt_jax.data.registry import open_dataset
+    from geoadapt_jax.pseudo_labels.labels import PseudoLabels
+
+    path = workdir / "pseudo_labels.npz"
+    if not path.exists():
+        return None
+    config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
+    train = open_dataset(config.target).subset("train")
+    st = pl.statistics(PseudoLabels.load(path), train.positions(), t_pos=float(config.pretrain.pos_radius),
+                       t_neg=float(config.pretrain.neg_radius))
+    return int(st["anchors"]), float(st["positive_precision"])
+
+
 def stage_minutes(workdir: pathlib.Path) -> dict:
     """{stage: minutes} from the workdir's stage markers."""
     out = {}
@@ -181,7 +201,7 @@ def study(args) -> list:
         train_lever(config_arg, overrides, wd, root / "base" if reuse else None, stages)
         r = cached_evaluation(wd)
         m = stage_minutes(wd)
-        rows.append((name, what, m, holdout_recall(wd), r))
+        rows.append((name, what, m, holdout_recall(wd), r, pseudo_label_quality(wd) if args.with_adapt else None))
         ga = f", GeoAdapt {r['geoadapt']['R@1']:.2f}" if "geoadapt" in r else ""
         print(f"[encoder] {name}: pretrain {m.get('pretrain', 0):.1f} min, supervised {m.get('supervised', 0):.1f} min; "
               f"R@1 source only {r['source_only']['R@1']:.2f}, supervised {r['supervised']['R@1']:.2f}{ga}", flush=True)
@@ -190,13 +210,14 @@ def study(args) -> list:
              ""]
     if args.with_adapt:
         lines += ["| lever | what changes | pre-training min | GCC + pseudo-labels + GeoAdapt min | supervised min | "
-                  "source hold-out R@1 | source only R@1 | GeoAdapt R@1 (R@5) | supervised R@1 (R@5) |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "source hold-out R@1 | source only R@1 | pseudo-labelled anchors (positives within radius) | "
+                  "GeoAdapt R@1 (R@5) | supervised R@1 (R@5) |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     else:
         lines += ["| lever | what changes | pre-training min | re-training min | training min | source hold-out R@1 | "
                   "source only R@1 | supervised R@1 | supervised R@5 | supervised F1max |",
                   "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, what, m, hold, r in rows:
+    for name, what, m, hold, r, pq in rows:
         s = r["supervised"]
         h = '-' if hold is None else f'{hold:.2f}'
         if args.with_adapt:
@@ -204,7 +225,9 @@ def study(args) -> list:
             ga = "skipped" if g is None else f"{g['R@1']:.2f} ({g['R@5']:.2f})"
             mid = m.get("gcc", 0) + m.get("pseudo_label", 0) + m.get("adapt", 0)
             lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {mid:.1f} | {m.get('supervised', 0):.1f} | "
-                         f"{h} | {r['source_only']['R@1']:.2f} | {ga} | {s['R@1']:.2f} ({s['R@5']:.2f}) |")
+                         f"{h} | {r['source_only']['R@1']:.2f} | "
+                         f"{'-' if pq is None else f'{pq[0]:,} ({100 * pq[1]:.1f}%)'} | {ga} | "
+                         f"{s['R@1']:.2f} ({s['R@5']:.2f}) |")
             continue
         f1 = f"{s['F1max']:.3f}" if "F1max" in s else "-"
         lines.append(f"| {name} | {what} | {m.get('pretrain', 0):.1f} | {m.get('supervised', 0):.1f} | "
