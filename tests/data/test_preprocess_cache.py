@@ -15,13 +15,14 @@ from geoadapt_jax.data.preprocess import host_finish, host_reduce, preprocess_ba
 CFG = PreprocessConfig(voxel_size=1.0, min_range=1.0, max_range=40.0, num_points=512, capacity=4096, backend="host")
 
 
-class CountingReader:
-    def __init__(self):
-        self.calls = 0
-
-    def __call__(self, path):
-        self.calls += 1
+def counting_reader():
+    """np.load that lists the paths it read (``reader.paths_read``)."""
+    def read(path):
+        read.paths_read.append(path)
         return np.load(path)
+
+    read.paths_read = []
+    return read
 
 
 def _cloud(rng, n):
@@ -41,7 +42,7 @@ def toy(tmp_path):
     poses[:12, 0, 3] = np.arange(12) * 1.0
     poses[12:, 0, 3] = np.arange(12) * 1.0 + 0.3
     return ScanDataset("toy", paths, np.arange(s) * 0.1, np.r_[np.zeros(12), np.ones(12)].astype(int), ("r0", "r1"),
-                       CountingReader(), {"train": np.arange(s)}, poses)
+                       counting_reader(), {"train": np.arange(s)}, poses)
 
 
 def test_reduce_then_finish_is_preprocessing():
@@ -70,7 +71,7 @@ def test_batches_the_same_with_and_without_cache(toy):
     plain = [[(np.asarray(x["xyz"]), np.asarray(x["mask"])) for x in b.epoch(e)] for e in range(3)]
     emb_plain = [np.asarray(x["xyz"]) for x in iterate_clouds(toy, np.arange(len(toy)), CFG, 5, seed=2)]
     cache = ReducedCache(1 << 26)
-    calls = toy.reader.calls
+    calls = len(toy.reader.paths_read)
     with caching(cache):
         assert active() is cache
         cached = [[(np.asarray(x["xyz"]), np.asarray(x["mask"])) for x in b.epoch(e)] for e in range(3)]
@@ -84,7 +85,7 @@ def test_batches_the_same_with_and_without_cache(toy):
         np.testing.assert_array_equal(x0, x1)
     # Every scan was read at most once under the cache, though epochs and the embedding revisit them.
     st = cache.stats()
-    assert toy.reader.calls - calls == st["misses"] == st["clouds"] <= len(toy)
+    assert len(toy.reader.paths_read) - calls == st["misses"] == st["clouds"] <= len(toy)
     assert st["hits"] > st["misses"]
     # Control: the epochs do differ from each other (fresh subsamples), so equality above is not vacuous.
     assert not np.array_equal(plain[0][0][0], plain[1][0][0])
