@@ -36,6 +36,7 @@ OVERRIDES = {
     "preprocess.target.capacity": 20000,
     "augment.translation": 0.005,
     "target.name": "renamed-target",
+    "preprocess_cache_mb": 0,  # README: 0 switches the reduced-cloud cache off
 }
 
 
@@ -56,6 +57,9 @@ def overridden(smoke_run, tmp_path_factory):
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
     proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # The cache was off: the run says nothing of reused clouds (with the default it does).
+    assert "preprocessing cache" not in proc.stdout
+    assert json.loads((out / "config.json").read_text())["preprocess_cache_mb"] == 0
     return out
 
 
