@@ -29,6 +29,9 @@ flags.mark_flags_as_required(["config"])
 
 def main(argv):
     del argv
+    from geoadapt_jax.allocator import tune_allocator
+
+    tune_allocator()  # before JAX runs anything: XLA's step buffers stay mapped (geoadapt_jax.allocator)
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     from geoadapt_jax import pipeline
     from geoadapt_jax.atomic import WriteError

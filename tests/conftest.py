@@ -17,6 +17,9 @@ import os
 import pathlib
 
 # Must happen before jax initialises its backends.
+from geoadapt_jax.allocator import tune_allocator  # noqa: E402
+
+tune_allocator()  # as the entry points do: XLA's buffers stay mapped between calls
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:

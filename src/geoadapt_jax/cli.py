@@ -553,6 +553,13 @@ def main(argv=None) -> int:
     from geoadapt_jax.locking import FolderBusyError
 
     args = build_parser().parse_args(argv)
+    from geoadapt_jax.allocator import tune_allocator
+
+    try:
+        tune_allocator()  # before JAX runs anything (geoadapt_jax.allocator)
+    except ValueError as exc:
+        print(f"geoadapt {args.command}: {exc}", file=sys.stderr, flush=True)
+        return 2
     try:
         with _warnings_to_stderr(args.command), io.count_nonfinite() as tally:
             rc = int(args.fn(args) or 0)

@@ -318,8 +318,10 @@ def evaluate_stage(config, run: Run, target, methods_params: dict, model_cfg, pr
         sgv = dict(k=k_sgv, d_thr=float(gcc_cfg.d_thr), num_iters=int(e.sgv_num_iters),
                    num_corr=num_corr, normalize=e.sgv_normalize)
         sgv_note = " " + sgv_description(sgv)
+        memo: dict = {}  # a pair both rankings retrieve is scored once
         for name in [m for m in ("source_only", "geoadapt") if m in emb]:
-            inter_rank, intra_rank = sgv_rank_fns(emb[name]["global"], src, sgv, top1.setdefault(f"{name}_sgv", []))
+            inter_rank, intra_rank = sgv_rank_fns(emb[name]["global"], src, sgv, top1.setdefault(f"{name}_sgv", []),
+                                                  memo=memo)
             record(f"{name}_sgv", evaluate_method(proto, emb[name]["global"], inter_rank=inter_rank,
                                                   intra_rank=intra_rank))
 

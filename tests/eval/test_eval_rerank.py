@@ -100,3 +100,46 @@ def test_pair_scores_with_num_corr_equal_the_reference_composition():
         want.append(float(core.sgv_score(xq[i][np.asarray(ra)], xc[i][np.asarray(rb)], cm, 1.0, 5)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     assert min(got[0::2]) > 3 * max(got[1::2])  # the noisy copies beat the random clouds
+
+
+def test_memo_scores_a_shared_pair_once_and_changes_no_result():
+    # Two rankings of the same clouds (as source only and GeoAdapt are re-ranked on the same
+    # local features): with a shared memo the second scores only the pairs the first did not,
+    # and both results equal those without the memo bit for bit (real SGV scores, chunks of 4,
+    # so a memoised pair is scored in other company than it would be without the memo).
+    rng = np.random.default_rng(1)
+    q, b, n, c = 5, 12, 48, 6
+    qx, dx = np.stack([_cloud(rng, n) for _ in range(q)]), np.stack([_cloud(rng, n) for _ in range(b)])
+    dx[4] = qx[0] + np.float32(0.05)
+    qf, df = rng.normal(size=(q, n, c)).astype(np.float32), rng.normal(size=(b, n, c)).astype(np.float32)
+    df[4] = qf[0]
+    qm, dm = np.ones((q, n), bool), np.ones((b, n), bool)
+    first = np.stack([rng.permutation(b)[:6] for _ in range(q)])
+    first[0] = [0, 1, 2, 3, 5, 4]  # the copy of query 0, last by descriptor
+    second = np.concatenate([first[:, 3:], np.stack([rng.permutation(b)[:3] for _ in range(q)])], axis=1)
+    scored = []
+
+    def counting(*args):
+        scored.append(int(args[0].shape[0]))
+        return rerank.pair_sgv_scores(*args, d_thr=0.4, num_iters=5)
+
+    kw = dict(k=6, pair_chunk=4, d_thr=0.4)
+    plain = [rerank.sgv_rerank(r, qx, qf, qm, dx, df, dm, **kw) for r in (first, second)]
+    memo, ids = {}, dict(query_ids=np.arange(q) + 100, db_ids=np.arange(b))
+    with_memo = [rerank.sgv_rerank(r, qx, qf, qm, dx, df, dm, score_fn=counting, memo=memo, **ids, **kw)
+                 for r in (first, second)]
+    for a, m in zip(plain, with_memo):
+        np.testing.assert_array_equal(a.rankings, m.rankings)
+        np.testing.assert_array_equal(a.scores, m.scores)
+    fresh = sum(len(set(second[i].tolist()) - set(first[i].tolist())) for i in range(q))
+    assert len(memo) == q * 6 + fresh
+    assert sum(scored) == 4 * (-(-q * 6 // 4)) + 4 * (-(-fresh // 4))  # whole chunks, the last padded
+    assert plain[0].rankings[0, 0] == 4
+    # Control: the memo is read, so a wrong score in it changes the ranking.
+    wrong = {key: (-1.0 if key == (100, 4) else s) for key, s in memo.items()}
+    bad = rerank.sgv_rerank(first, qx, qf, qm, dx, df, dm, memo=wrong, **ids, **kw)
+    assert bad.rankings[0, 0] != 4
+    with pytest.raises(ValueError, match="query_ids and db_ids"):
+        rerank.sgv_rerank(first, qx, qf, qm, dx, df, dm, memo={}, **kw)
+    with pytest.raises(ValueError, match=r"query_ids must be \[5\]"):
+        rerank.sgv_rerank(first, qx, qf, qm, dx, df, dm, memo={}, query_ids=np.arange(4), db_ids=np.arange(b), **kw)

@@ -153,3 +153,18 @@ def test_yaw_invariant_model_is_invariant_to_rotation_about_z(projection):
             np.testing.assert_allclose(np.asarray(o1["local"])[mask], np.asarray(o2["local"])[mask], atol=1e-4)
         else:
             assert g_diff > 1e-3 * scale
+
+
+@pytest.mark.parametrize("cfg", [CFG, dataclasses.replace(CFG, global_levels=(0, 1), global_pool="netvlad")],
+                         ids=["gem", "multiscale_netvlad"])
+def test_jitted_init_equals_eager_init_control_other_key(cfg):
+    # init_model is jitted (one compilation instead of one per operation); the parameters must be
+    # those the eager init gives, bit for bit, or every trained number of the project would move.
+    key = jax.random.key(3)
+    jitted = jax.tree.leaves(init_model(key, cfg))
+    eager = jax.tree.leaves(init_model.__wrapped__(key, cfg))
+    assert len(jitted) == len(eager) > 0
+    for a, b in zip(jitted, eager):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+    other = jax.tree.leaves(init_model(jax.random.key(4), cfg))
+    assert not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jitted, other))

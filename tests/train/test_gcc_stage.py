@@ -111,3 +111,42 @@ def test_bad_gcc_section():
         gcc_stage.gcc_config_of(ml_collections.ConfigDict({"gcc": {"epoch": 3}}))
     cfg, train = gcc_stage.gcc_config_of(None)
     assert cfg == gcc.GCCConfig() and train["epochs"] == 5 and train["lr"] == 0.01
+
+
+def test_context_rows_one_pass_equal_descriptor_then_local_passes():
+    # The anchor-context rows come from one embedding pass over every cloud. Oracle: the two
+    # passes they replace (descriptors of every cloud without the local decoder, then local
+    # features of the anchors and their candidates only, in batches of their own), which must
+    # give the same rows bit for bit; control: another seed's preprocessing gives other rows.
+    from geoadapt_jax import pseudo_labels as pl
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+    from geoadapt_jax.embedding import embed_clouds
+    from geoadapt_jax.gcc import batched
+
+    model_cfg = ModelConfig.tiny(num_points=128)
+    params = init_model(jax.random.key(0), model_cfg)
+    ds = _world_dataset(num_scans=20)
+    gcc_cfg = gcc.GCCConfig(num_corr=32, hidden=(8,), d_thr=1.0, context="anchor")
+    pre = PreprocessConfig(voxel_size=0.0, min_range=0.0, max_range=30.0, num_points=128, capacity=4096)
+    t = {"embed_batch": 8, "seed": 0, "profile_chunk": 12, "pos_radius": 3.0, "context_neg_radius": 3.0}
+    anchors, k = np.array([0, 5, 11, 17]), 3
+    feats, labels, kept = gcc_stage._context_rows(params, model_cfg, ds, anchors, gcc_cfg, t, pre, k)
+
+    glob = embed_clouds(params, model_cfg, ds, np.arange(len(ds)), pre, batch_size=8, seed=0, with_local=False,
+                        keep_clouds=False)["global"]
+    cand = np.asarray(pl.retrieve_topk(glob, k=k)[0])[anchors]
+    needed = np.unique(np.concatenate([anchors, cand.ravel()]))
+    assert needed.size < len(ds)  # the local pass of the oracle batches a strict subset
+    e = embed_clouds(params, model_cfg, ds, needed, pre, batch_size=8, seed=0, with_local=True, keep_clouds=True)
+    where = {int(i): j for j, i in enumerate(needed)}
+    a = [where[int(i)] for i in anchors]
+    c = np.vectorize(where.__getitem__)(cand)
+    prof, score = batched.candidate_set_profiles({"xyz": e["xyz"][a], "feat": e["local"][a], "mask": e["mask"][a]},
+                                                 {"xyz": e["xyz"][c], "feat": e["local"][c], "mask": e["mask"][c]},
+                                                 gcc_cfg)
+    want = np.asarray(classifier.context_features(prof, score)).reshape(len(anchors) * k, -1)
+    np.testing.assert_array_equal(feats, want)
+    dist = np.linalg.norm(ds.positions()[np.repeat(anchors, k)] - ds.positions()[cand.ravel()], axis=-1)
+    np.testing.assert_array_equal(labels, (dist <= 3.0).astype(np.int64))
+    other, _, _ = gcc_stage._context_rows(params, model_cfg, ds, anchors, gcc_cfg, {**t, "seed": 1}, pre, k)
+    assert not np.array_equal(other, feats)

@@ -142,3 +142,38 @@ def test_fill_epochs_runs_steps_per_epoch(dataset, tmp_path):
     run_adapt(cd, view, labels, params, str(tmp_path))
     ends = [r for r in read_metrics(str(tmp_path / "metrics.jsonl")) if r.get("event") == "epoch_end"]
     assert [r["steps"] for r in ends] == [one_pass + 2]  # one pass alone is two steps short
+
+
+def test_validate_embeds_the_shared_database_once(monkeypatch):
+    # Three runs, the 2nd and 3rd each queried against the 1st: the database is embedded once,
+    # and the numbers are those of embedding it again for every pair (the oracle below, with
+    # recall_at_n on separately embedded arrays); control: a model of another seed differs.
+    from geoadapt_jax.data.preprocess import PreprocessConfig
+    from geoadapt_jax.eval import recall_at_n
+    from geoadapt_jax.models import ModelConfig, init_model
+    from geoadapt_jax.train import pretrain
+
+    base = _world_dataset()
+    n = len(base)
+    ds = ScanDataset(name="three_runs", paths=base.paths + base.paths[: n // 2],
+                     timestamps=np.arange(n + n // 2, dtype=float),
+                     sequence=np.r_[base.sequence, np.full(n // 2, 2)], names=("00", "01", "02"),
+                     reader=base.reader, splits={"train": np.arange(n + n // 2)},
+                     poses=np.concatenate([base.poses, base.poses[: n // 2]]))
+    cfg = ModelConfig.tiny(num_points=64)
+    params = init_model(jax.random.key(0), cfg)
+    pre = PreprocessConfig(voxel_size=0.0, min_range=0.1, max_range=100.0, num_points=64, capacity=1024)
+    calls = []
+    real = pretrain.embed_dataset
+    monkeypatch.setattr(pretrain, "embed_dataset", lambda *a, **kw: calls.append(np.asarray(a[3])) or real(*a, **kw))
+    got = pretrain.validate(params, cfg, ds, pre, radius=3.0)
+    db = np.flatnonzero(ds.sequence == 0)
+    assert sum(np.array_equal(c, db) for c in calls) == 1 and len(calls) == 3
+    pos = ds.positions()
+    want = [recall_at_n(real(params, cfg, ds, q, pre), real(params, cfg, ds, db, pre), pos[q], pos[db], 3.0)
+            for q in (np.flatnonzero(ds.sequence == 1), np.flatnonzero(ds.sequence == 2))]
+    assert got["num_pairs"] == 2
+    for key in ("R@1", "R@5", "R@1%"):
+        assert got[key] == pytest.approx(np.mean([w[key] for w in want]), abs=1e-12)
+    other = pretrain.validate(init_model(jax.random.key(7), cfg), cfg, ds, pre, radius=3.0)
+    assert any(other[key] != got[key] for key in ("R@1", "R@5"))

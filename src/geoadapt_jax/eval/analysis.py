@@ -233,7 +233,7 @@ def sgv_description(sgv: dict) -> str:
                if sgv["normalize"] == "channels" else "features as given (no normalisation)."))
 
 
-def sgv_rank_fns(desc, src: dict, sgv: dict, seen: list):
+def sgv_rank_fns(desc, src: dict, sgv: dict, seen: list, memo: dict | None = None):
     """(inter_rank, intra_rank) of SGV re-ranking for :func:`evaluate_method`.
 
     Args:
@@ -243,22 +243,32 @@ def sgv_rank_fns(desc, src: dict, sgv: dict, seen: list):
       sgv: keyword arguments of ``rerank.sgv_rerank`` (``k`` re-ranked, ``d_thr``, ...).
       seen: receives the top-1 (q_rows, db_rows, idx, -score) of every inter-sequence run pair,
         for :func:`top1_pr`.
+      memo: optional dict of SGV pair scores keyed by (query row, database row), shared by the
+        rank functions of several descriptors re-ranked on the same ``src`` and ``sgv``: a pair
+        that two rankings both retrieve is scored once (``rerank.sgv_rerank``'s memo).
     """
     from geoadapt_jax.eval import rerank
 
     k = int(sgv["k"])
 
+    def ids(q_rows, db_rows):
+        if memo is None:
+            return {}
+        return {"memo": memo, "query_ids": np.asarray(q_rows).reshape(-1), "db_ids": np.asarray(db_rows).reshape(-1)}
+
     def inter_rank(q_rows, db_rows, depth):
         idx, _ = topk_neighbours(desc[q_rows], desc[db_rows], max(depth, k))
         rr = rerank.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
-                        src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv)
+                               src["xyz"][db_rows], src["local"][db_rows], src["mask"][db_rows], **sgv,
+                               **ids(q_rows, db_rows))
         seen.append((q_rows, db_rows, rr.rankings[:, 0], -rr.scores[:, 0].astype(np.float64)))
         return rr.rankings[:, :depth]
 
     def intra_rank(q_rows, db_valid, depth):
         idx, _ = topk_neighbours(desc[q_rows], desc, max(depth, k), db_valid=db_valid)
         rr = rerank.sgv_rerank(idx, src["xyz"][q_rows], src["local"][q_rows], src["mask"][q_rows],
-                        src["xyz"], src["local"], src["mask"], **sgv)
+                               src["xyz"], src["local"], src["mask"], **sgv,
+                               **ids(q_rows, np.arange(len(src["xyz"]))))
         return rr.rankings[:, :depth], finite_distance(-rr.scores[:, 0])
 
     return inter_rank, intra_rank

@@ -98,7 +98,8 @@ class RerankResult:
 def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_mask, *, k: int = 20,
                d_thr: float = 0.4, num_iters: int = 5, num_corr: int | None = None,
                block_size: int | None = None, normalize: str | None = "channels", pair_chunk: int = 64,
-               score_fn=None, progress: bool = False) -> RerankResult:
+               score_fn=None, progress: bool = False, memo: dict | None = None, query_ids=None,
+               db_ids=None) -> RerankResult:
     """Re-sort each query's top-k candidates by descending SGV score.
 
     Args:
@@ -112,6 +113,12 @@ def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_
       pair_chunk: pairs per jitted call (memory O(pair_chunk x N^2) on the dense path).
       score_fn: replaces ``pair_sgv_scores`` (same positional arguments, returns [P]).
       progress: show a tqdm progress bar.
+      memo: optional dict of pair scores shared between calls that score pairs of the same
+        clouds with the same features and settings (two rankings re-ranked on one set of local
+        features): {(query id, database id): score}. Pairs found in it are not scored again,
+        the others are added. Needs query_ids [Q] and db_ids [B], the clouds' ids (any ints
+        that name a cloud the same way in every call). A pair's score does not depend on the
+        pairs it is scored beside, so the result is the one without the memo.
 
     Returns:
       ``RerankResult``; ties in score keep the original (descriptor) order.
@@ -138,10 +145,26 @@ def sgv_rerank(rankings, query_xyz, query_feat, query_mask, db_xyz, db_feat, db_
         return np.asarray(score_fn(jnp.asarray(qx[a]), jnp.asarray(qf[a]), jnp.asarray(qm[a]),
                                    jnp.asarray(bx[b]), jnp.asarray(bf[b]), jnp.asarray(bm[b])), np.float32)
 
-    with tqdm(total=total, desc="SGV pairs", unit="pair", disable=not progress) as bar:
-        out = host.map_chunks(call, (qi, ci), chunk, pad="first", on_chunk=lambda start, stop: bar.update(stop - start))
+    todo = np.arange(total)
+    if memo is not None:
+        if query_ids is None or db_ids is None:
+            raise ValueError("sgv_rerank: memo needs query_ids and db_ids (the ids the memo's pairs are keyed by)")
+        query_ids, db_ids = np.asarray(query_ids, np.int64), np.asarray(db_ids, np.int64)
+        if query_ids.shape != (qx.shape[0],) or db_ids.shape != (bx.shape[0],):
+            raise ValueError(f"sgv_rerank: query_ids must be [{qx.shape[0]}] and db_ids [{bx.shape[0]}], "
+                             f"got {query_ids.shape} and {db_ids.shape}")
+        keys = list(zip(query_ids[qi].tolist(), db_ids[ci].tolist()))
+        known = np.array([key in memo for key in keys], bool)
+        if known.any():
+            scores[qi[known], slot[known]] = np.array([memo[key] for key, hit in zip(keys, known) if hit], np.float32)
+        todo = np.flatnonzero(~known)
+    with tqdm(total=todo.size, desc="SGV pairs", unit="pair", disable=not progress) as bar:
+        out = host.map_chunks(call, (qi[todo], ci[todo]), chunk, pad="first",
+                              on_chunk=lambda start, stop: bar.update(stop - start))
     if out is not None:
-        scores[qi, slot] = out
+        scores[qi[todo], slot[todo]] = out
+        if memo is not None:
+            memo.update(zip((keys[i] for i in todo.tolist()), out.tolist()))
     order = np.argsort(-scores, axis=1, kind="stable")
     new = rankings.copy()
     new[:, :k] = np.take_along_axis(top, order, axis=1)

@@ -3,6 +3,9 @@ inlier probabilities and beta, and a positive and a negative example pair for th
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import numpy as np
 
 from geoadapt_jax import gcc
@@ -17,27 +20,37 @@ def correspondence_details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mas
     other candidates, the context beta is computed in (required then).
 
     Returns numpy {"corr_a": [K, 3], "corr_b": [K, 3], "eigenvector": [K], "valid": [K], "beta": ()}.
+    One jitted call per configuration (not an eager chain of small compilations).
     """
     import jax.numpy as jnp
 
-    xyz_a, feat_a, mask_a = jnp.asarray(xyz_a), jnp.asarray(feat_a), jnp.asarray(mask_a)
-    xyz_b, feat_b, mask_b = jnp.asarray(xyz_b), jnp.asarray(feat_b), jnp.asarray(mask_b)
+    if gcc_cfg.context == "anchor" and others is None:
+        raise ValueError("correspondence_details: GCCConfig.context='anchor' needs the anchor's other candidates")
+    if gcc_cfg.context != "anchor":
+        others = None
+    arrays = [jnp.asarray(x) for x in (xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b)]
+    others = None if others is None else tuple(jnp.asarray(x) for x in others)
+    ca, cb, e, cm, beta = _details(gcc_params, *arrays, others, gcc_cfg)
+    return {"corr_a": np.asarray(ca), "corr_b": np.asarray(cb), "eigenvector": np.asarray(e),
+            "valid": np.asarray(cm), "beta": float(beta)}
+
+
+@functools.partial(jax.jit, static_argnums=(8,))
+def _details(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, others, gcc_cfg):
+    import jax.numpy as jnp
+
     c = gcc.pair_correspondences(xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
     # The clouds indexed by the chain's rows (its xyz_a / xyz_b hold 0 in empty slots).
     ca, cb, e, cm = xyz_a[c.rows_a], xyz_b[c.rows_b], c.eigenvector, c.mask
-    if gcc_cfg.context == "anchor":
-        if others is None:
-            raise ValueError("correspondence_details: GCCConfig.context='anchor' needs the anchor's other candidates")
-        cands = {"xyz": jnp.concatenate([xyz_b[None], jnp.asarray(others[0])]),
-                 "feat": jnp.concatenate([feat_b[None], jnp.asarray(others[1])]),
-                 "mask": jnp.concatenate([mask_b[None], jnp.asarray(others[2])])}
+    if others is not None:
+        cands = {"xyz": jnp.concatenate([xyz_b[None], others[0]]),
+                 "feat": jnp.concatenate([feat_b[None], others[1]]),
+                 "mask": jnp.concatenate([mask_b[None], others[2]])}
         anchor = {"xyz": xyz_a[None], "feat": feat_a[None], "mask": mask_a[None]}
         beta = gcc.score_candidate_sets(gcc_params, anchor, {k: v[None] for k, v in cands.items()}, gcc_cfg)[0, 0]
     else:
         beta = gcc.pair_likelihood(gcc_params, xyz_a, feat_a, mask_a, xyz_b, feat_b, mask_b, gcc_cfg)
-    e = e / jnp.maximum(jnp.max(e), 1e-12)
-    return {"corr_a": np.asarray(ca), "corr_b": np.asarray(cb), "eigenvector": np.asarray(e),
-            "valid": np.asarray(cm), "beta": float(beta)}
+    return ca, cb, e / jnp.maximum(jnp.max(e), 1e-12), cm, beta
 
 
 def example_pairs(emb, proto, gcc_params, gcc_cfg, k: int = 50) -> dict:

@@ -129,8 +129,14 @@ class PlaceRecognitionNet(nn.Module):
         return out
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "batch_size"))
 def init_model(key: jax.Array, cfg: ModelConfig, batch_size: int = 1):
-    """Parameters of `PlaceRecognitionNet(cfg)` (the 'params' collection), from key (consumed)."""
+    """Parameters of `PlaceRecognitionNet(cfg)` (the 'params' collection), from key (consumed).
+
+    Jitted: one compilation per config instead of one per operation of an eager init (about
+    300 small ones for the demo's model, several seconds); the parameters are bit-identical
+    to the eager init's (tests/models).
+    """
     xyz = jax.random.normal(jax.random.fold_in(key, 1), (batch_size, cfg.num_points, 3)) * 10.0
     mask = jnp.ones((batch_size, cfg.num_points), bool)
     return PlaceRecognitionNet(cfg).init(key, xyz, mask)["params"]

@@ -94,11 +94,15 @@ def validate(params, model_cfg, dataset, preprocess_cfg, radius: float = 3.0, ma
 
     pos = dataset.positions()
     results = []
+    databases = {}  # every run is queried against the same first run: embed that once
     for q, db in _val_pairs(dataset):
         if max_queries is not None:
             q = q[:: max(1, len(q) // int(max_queries))][: int(max_queries)]
         dq = embed_dataset(params, model_cfg, dataset, q, preprocess_cfg, batch_size)
-        dd = embed_dataset(params, model_cfg, dataset, db, preprocess_cfg, batch_size)
+        db_key = np.asarray(db, np.int64).tobytes()
+        if db_key not in databases:
+            databases[db_key] = embed_dataset(params, model_cfg, dataset, db, preprocess_cfg, batch_size)
+        dd = databases[db_key]
         r = recall_at_n(dq, dd, pos[q], pos[db], radius)
         if all(np.isfinite(v) for v in r.values()):
             results.append(r)

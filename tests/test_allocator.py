@@ -1,0 +1,70 @@
+"""geoadapt_jax.allocator: a jitted call's buffers are not faulted in again on every call (measured
+in fresh processes, with the system allocator as the failing control), and bad settings."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from _paths import REPO_ROOT
+from geoadapt_jax import allocator
+
+# A jitted call whose 64 MiB output is freed before the next call: with glibc's defaults every
+# call maps it afresh and touches its 16,384 pages again. The median over ten calls (the heap may
+# grow once).
+PROBE = r"""
+import json, resource, sys
+from geoadapt_jax.allocator import tune_allocator
+applied = tune_allocator()
+import jax, jax.numpy as jnp, numpy as np
+f = jax.jit(lambda x: x * 2.0 + 1.0)
+x = jnp.ones((16 * 2**20,), jnp.float32)
+for _ in range(3):
+    f(x).block_until_ready()
+faults = []
+for _ in range(10):
+    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    y = f(x).block_until_ready()
+    del y
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+print(json.dumps({"applied": applied, "faults_per_call": float(np.median(faults)), "check": float(f(x)[123])}))
+"""
+
+
+def _probe(mode):
+    env = {**os.environ, allocator.ENV_VAR: mode, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", PROBE], env=env, cwd=REPO_ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(allocator._libc() is None, reason="needs glibc (mallopt)")
+def test_tuned_allocator_keeps_buffers_mapped_control_system_allocator():
+    tuned, system = _probe("tuned"), _probe("system")
+    assert tuned["applied"] == allocator.SETTINGS and system["applied"] is None
+    assert tuned["check"] == system["check"] == 3.0  # same results
+    # The control faults in (nearly) every page of the 64 MiB output on every call ...
+    assert system["faults_per_call"] > 0.5 * 16 * 2**20 * 4 / 4096
+    # ... the tuned process reuses the memory it freed.
+    assert tuned["faults_per_call"] < 0.1 * system["faults_per_call"]
+
+
+def test_bad_setting_is_refused_naming_the_variable(monkeypatch):
+    monkeypatch.setenv(allocator.ENV_VAR, "jemalloc")
+    with pytest.raises(ValueError, match="GEOADAPT_ALLOCATOR must be 'tuned'.*'jemalloc'"):
+        allocator.tune_allocator()
+    monkeypatch.setenv(allocator.ENV_VAR, "system")
+    assert allocator.tune_allocator() is None
+
+
+def test_cli_reports_a_bad_setting_in_one_line(monkeypatch, capsys):
+    from geoadapt_jax import cli
+
+    monkeypatch.setenv(allocator.ENV_VAR, "fast")
+    assert cli.main(["describe", str(REPO_ROOT)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("geoadapt describe: GEOADAPT_ALLOCATOR must be") and "Traceback" not in err
