@@ -12,7 +12,7 @@ import pathlib
 
 from geoadapt_jax import atomic
 
-ORDER = ["voxel_pad", "data_loading", "synthetic", "revisit_changes", "train_throughput", "train_profile", "gcc_throughput", "gcc_floor",
+ORDER = ["voxel_pad", "data_loading", "synthetic", "revisit_changes", "train_throughput", "train_profile", "train_allocator", "gcc_throughput", "gcc_floor",
          "pseudo_labels", "pseudo_label_scale", "distributed", "index_latency", "demo", "kitti_bev", "encoder",
          "rehearsal"]
 HEADER = """# Benchmark results

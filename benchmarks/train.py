@@ -4,6 +4,8 @@
         [--no-reference] [--write]
     .venv/bin/python -m benchmarks.train profile [--points 4096] [--tuples 8] [--rounds 3]
         [--models demo,real] [--write]
+    .venv/bin/python -m benchmarks.train allocator [--points 1024 4096] [--tuples 8] [--steps 10]
+        [--rounds 2] [--write]
     ... --smoke                                   # the smallest sizes (checks that it runs)
 
 throughput: train-step and forward throughput (clouds/s) and peak memory of the demo model, per
@@ -27,6 +29,13 @@ interleaved with the others (best of `--rounds`):
 plus XLA's cost analysis of the compiled step (flops, bytes accessed) against its measured
 time: the achieved GFLOP/s and GB/s say whether the step runs near the arithmetic or the
 memory bound of this CPU, or neither (many small, dependent operations).
+
+allocator: the pre-training step of the demo model (batch 8 tuples = 24 clouds, the setting of
+`throughput`) with glibc's allocator as it comes (GEOADAPT_ALLOCATOR=system, the baseline) and
+as `geoadapt_jax.allocator.tune_allocator` sets it, each in its own fresh process, the two
+alternating for `--rounds` rounds: wall and kernel (system) time a step, minor page faults a
+step, peak resident memory, the tuned step's time as a ratio to the baseline's of the same
+round, and the loss after the last step (equal: the allocator changes no result).
 """
 
 from __future__ import annotations
@@ -224,6 +233,66 @@ def profile_cmd(args):
     return results
 
 
+# ------------------------------------------------------------------------------------------ allocator
+def allocator_setting(points: int, tuples: int, steps: int, mode: str) -> dict:
+    """One fresh process: the demo model's pre-training step under ``mode`` ("system" / "tuned")."""
+    import os
+    import resource
+
+    os.environ["GEOADAPT_ALLOCATOR"] = mode
+    from geoadapt_jax.allocator import tune_allocator
+
+    applied = tune_allocator()  # before JAX runs anything
+    import jax
+    import optax
+
+    from geoadapt_jax.models import ModelConfig, init_model
+    from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step
+
+    cfg = dataclasses.replace(ModelConfig.demo(), num_points=points)
+    batch = synthetic_batch(points, tuples)
+    tx = optax.adam(1e-3)
+    state = create_train_state(init_model(jax.random.key(0), cfg), tx, jax.random.key(1))
+    step = make_pretrain_step(cfg, StepConfig(num_neg=256), tx)
+    for _ in range(2):
+        state, m = step(state, batch)
+    jax.block_until_ready(m)
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, batch)
+    jax.block_until_ready(m)
+    wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+    return {"mode": mode, "applied": applied is not None, "points": points, "batch": 3 * tuples,
+            "step_ms": 1e3 * wall / steps, "user_ms": 1e3 * (r1.ru_utime - r0.ru_utime) / steps,
+            "sys_ms": 1e3 * (r1.ru_stime - r0.ru_stime) / steps, "faults": (r1.ru_minflt - r0.ru_minflt) / steps,
+            "peak_rss_mib": harness.maxrss_mib(), "loss": float(m["loss"])}
+
+
+def allocator_cmd(args):
+    rows = []
+    for n in args.points:
+        for r in range(args.rounds):
+            pair = {mode: harness.isolated(allocator_setting, points=n, tuples=args.tuples, steps=args.steps, mode=mode)
+                    for mode in ("system", "tuned")}
+            for mode in ("system", "tuned"):
+                rows.append({**pair[mode], "round": r, "ratio": pair["system"]["step_ms"] / pair[mode]["step_ms"]})
+                print(rows[-1], flush=True)
+    lines = [
+        "| allocator | points | round | step ms | speed-up (baseline step / this step, same round) | user ms | kernel ms | page faults a step | peak RSS MiB | loss |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        name = "glibc as it comes (baseline)" if r["mode"] == "system" else "tune_allocator()"
+        lines.append(f"| {name} | {r['points']} | {r['round']} | {r['step_ms']:.0f} | {r['ratio']:.2f} | "
+                     f"{r['user_ms']:.0f} | {r['sys_ms']:.0f} | {r['faults']:,.0f} | {r['peak_rss_mib']:.0f} | "
+                     f"{r['loss']:.6f} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.write:
+        harness.write_table("train_allocator", "allocator", table, args.cmd)
+    return rows
+
+
 # ------------------------------------------------------------------------------------------ command line
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__.splitlines()[0])
@@ -240,6 +309,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--models", default="demo,real")
     p.set_defaults(run=profile_cmd)
+    p = sub.add_parser("allocator", help="the train step with glibc's allocator as it comes and tuned")
+    p.add_argument("--points", type=int, nargs="+", default=[1024, 4096])
+    p.add_argument("--tuples", type=int, default=8)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=2)
+    p.set_defaults(run=allocator_cmd)
     return ap
 
 
@@ -247,6 +322,7 @@ def parser() -> argparse.ArgumentParser:
 SMOKE = {
     "throughput": dict(points=[256], tuples=2, steps=1, no_reference=True),
     "profile": dict(points=256, tuples=2, rounds=1, models="demo"),
+    "allocator": dict(points=[256], tuples=2, steps=1, rounds=1),
 }
 
 
