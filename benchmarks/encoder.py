@@ -59,6 +59,9 @@ LEVERS = {
                     False),
     "pretrain_x4": ("pre-training 4 x longer (20 x 100 steps)",
                     ["--config.pretrain.epochs=20", "--config.pretrain.decay_epochs=(16,)"], False),
+    "level_ground": ("ground-levelled inputs: each cloud's ground plane fitted, the cloud rotated level and put at "
+                     "z = 0 before the yaw-invariant features (roll, pitch and mounting height taken out)",
+                     ["--config.model.level_ground=true"], False),
 }
 
 TARGETS = {

@@ -56,6 +56,11 @@ class ModelConfig:
       into sa_centres (default: the coarsest only). Several levels are pooled one by one (each
       with its own point MLP and pooling) and their pooled vectors concatenated before the last
       linear layer: multi-scale context for the descriptor.
+    level_ground: fit each cloud's ground plane and feed the network the cloud rotated so that
+      the plane is horizontal and shifted so that it is at z = 0 (``ops.level_ground``): with
+      yaw_invariant, the inputs no longer change with the sensor's roll, pitch and mounting
+      height either. Distances between points are kept, so the neighbourhoods are the same and
+      every output row still belongs to the same input point.
     """
 
     num_points: int = 1024
@@ -82,6 +87,7 @@ class ModelConfig:
     global_levels: tuple = (-1,)
     sa_conv: str = "pointnet"
     kp_sigma: float = 0.4
+    level_ground: bool = False
 
     def __post_init__(self):
         for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp", "global_levels"):

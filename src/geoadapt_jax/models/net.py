@@ -14,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from geoadapt_jax import ops
 from geoadapt_jax.models.config import ModelConfig
 from geoadapt_jax.models.layers import (GeM, FeaturePropagation, NetVLAD, SetAbstraction, SharedMLP,
                                        yaw_invariant_point_features)
@@ -122,6 +123,8 @@ class PlaceRecognitionNet(nn.Module):
         # Padded rows may hold any value (even huge ones); zero them so nothing downstream can
         # overflow on them, although no masked row is ever read into a valid output.
         xyz = jnp.where(mask[..., None], xyz, 0.0).astype(jnp.float32)
+        if self.cfg.level_ground:
+            xyz = jax.vmap(ops.level_ground)(xyz, mask)
         levels = Encoder(self.cfg, name=ENCODER)(xyz, mask)
         out = {"global": GlobalHead(self.cfg, name=GLOBAL_HEAD)(levels[1:])}
         if with_local:

@@ -1,6 +1,8 @@
 """Pure, jittable geometry on padded clouds: voxel grid, range crop, fixed-size sampling and
-padding, farthest point sampling, neighbour queries, and SE(3) helpers (numpy or jnp)."""
+padding, farthest point sampling, neighbour queries, ground levelling, and SE(3) helpers
+(numpy or jnp)."""
 
+from geoadapt_jax.ops.ground import ground_plane, level_ground
 from geoadapt_jax.ops.neighbors import ball_query, knn
 from geoadapt_jax.ops.padding import pad_points, sample_or_pad
 from geoadapt_jax.ops.sampling import farthest_point_sampling
@@ -18,7 +20,9 @@ __all__ = [
     "VOXEL_KEY_LIMIT",
     "ball_query",
     "farthest_point_sampling",
+    "ground_plane",
     "knn",
+    "level_ground",
     "pad_points",
     "range_crop",
     "sample_or_pad",
