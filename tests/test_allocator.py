@@ -12,8 +12,8 @@ from _paths import REPO_ROOT
 from geoadapt_jax import allocator
 
 # A jitted call whose 64 MiB output is freed before the next call: with glibc's defaults every
-# call maps it afresh and touches its 16,384 pages again. The median over ten calls (the heap may
-# grow once).
+# call maps it afresh and touches its 16,384 pages again. The median over ten calls, after
+# fifteen in which the tuned heap settles.
 PROBE = r"""
 import json, resource, sys
 from geoadapt_jax.allocator import tune_allocator
@@ -21,7 +21,7 @@ applied = tune_allocator()
 import jax, jax.numpy as jnp, numpy as np
 f = jax.jit(lambda x: x * 2.0 + 1.0)
 x = jnp.ones((16 * 2**20,), jnp.float32)
-for _ in range(3):
+for _ in range(15):  # the heap settles in the first few calls (the frees come asynchronously)
     f(x).block_until_ready()
 faults = []
 for _ in range(10):
@@ -68,3 +68,27 @@ def test_cli_reports_a_bad_setting_in_one_line(monkeypatch, capsys):
     assert cli.main(["describe", str(REPO_ROOT)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("geoadapt describe: GEOADAPT_ALLOCATOR must be") and "Traceback" not in err
+
+
+@pytest.mark.skipif(allocator._libc() is None, reason="needs glibc (malloc_trim)")
+def test_release_free_memory_makes_growth_measurable_again():
+    # Under the tuned allocator (this suite's), a freed 64 MiB block stays resident, so the same
+    # allocation again adds no resident memory; after release_free_memory() it adds its 64 MiB.
+    import numpy as np
+
+    def rss():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    def growth_of_alloc():
+        r0 = rss()
+        a = np.ones(64 << 20, np.uint8)
+        grew = rss() - r0
+        del a
+        return grew
+
+    growth_of_alloc()
+    kept = growth_of_alloc()
+    assert allocator.release_free_memory() is True
+    released = growth_of_alloc()
+    assert kept < 8 << 20 and released > 48 << 20

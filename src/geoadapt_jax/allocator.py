@@ -20,6 +20,11 @@ it first thing in a process, before JAX has run anything (its threads keep the a
 first allocate from); ``python -m experiments.run``, the ``geoadapt`` command and the test
 suite do. ``GEOADAPT_ALLOCATOR=system`` in the environment leaves the allocator as it is. On
 a C library without ``mallopt`` (not glibc) it does nothing.
+
+Memory that is kept this way is not resident-new when it is reused, so a measurement of how
+much a piece of code makes the process grow (peak resident set size) sees only what exceeds
+the kept heap; ``release_free_memory()`` (glibc's ``malloc_trim(0)``) gives the free memory
+back first, as the tests' memory bounds on the readers do.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["ENV_VAR", "SETTINGS", "tune_allocator"]
+__all__ = ["ENV_VAR", "SETTINGS", "release_free_memory", "tune_allocator"]
 
 ENV_VAR = "GEOADAPT_ALLOCATOR"
 
@@ -74,3 +79,13 @@ def tune_allocator() -> dict | None:
             raise ValueError(f"tune_allocator: glibc refused mallopt({name}, {value})")
     _applied = dict(SETTINGS)
     return _applied
+
+
+def release_free_memory() -> bool:
+    """Give the heap's free memory back to the system (glibc ``malloc_trim(0)``), e.g. before
+    measuring how much resident memory a call adds. Returns False where that is not glibc."""
+    lib = _libc()
+    if lib is None or not hasattr(lib, "malloc_trim"):
+        return False
+    lib.malloc_trim(ctypes.c_size_t(0))
+    return True
