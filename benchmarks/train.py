@@ -6,6 +6,8 @@
         [--models demo,real] [--write]
     .venv/bin/python -m benchmarks.train allocator [--points 1024 4096] [--tuples 8] [--steps 10]
         [--rounds 2] [--write]
+    .venv/bin/python -m benchmarks.train precision [--points 1024 4096] [--tuples 8] [--steps 10]
+        [--rounds 2] [--write]
     ... --smoke                                   # the smallest sizes (checks that it runs)
 
 throughput: train-step and forward throughput (clouds/s) and peak memory of the demo model, per
@@ -36,6 +38,9 @@ as `geoadapt_jax.allocator.tune_allocator` sets it, each in its own fresh proces
 alternating for `--rounds` rounds: wall and kernel (system) time a step, minor page faults a
 step, peak resident memory, the tuned step's time as a ratio to the baseline's of the same
 round, and the loss after the last step (equal: the allocator changes no result).
+
+precision: the same step (tuned allocator) with the point MLPs in float32 (the baseline) and in
+bfloat16 (`ModelConfig.compute_dtype`, mixed precision), fresh processes alternating per round.
 """
 
 from __future__ import annotations
@@ -234,8 +239,9 @@ def profile_cmd(args):
 
 
 # ------------------------------------------------------------------------------------------ allocator
-def allocator_setting(points: int, tuples: int, steps: int, mode: str) -> dict:
-    """One fresh process: the demo model's pre-training step under ``mode`` ("system" / "tuned")."""
+def allocator_setting(points: int, tuples: int, steps: int, mode: str, compute_dtype: str = "float32") -> dict:
+    """One fresh process: the demo model's pre-training step under ``mode`` ("system" / "tuned"),
+    its point MLPs in ``compute_dtype``."""
     import os
     import resource
 
@@ -249,7 +255,7 @@ def allocator_setting(points: int, tuples: int, steps: int, mode: str) -> dict:
     from geoadapt_jax.models import ModelConfig, init_model
     from geoadapt_jax.train import StepConfig, create_train_state, make_pretrain_step
 
-    cfg = dataclasses.replace(ModelConfig.demo(), num_points=points)
+    cfg = dataclasses.replace(ModelConfig.demo(), num_points=points, compute_dtype=compute_dtype)
     batch = synthetic_batch(points, tuples)
     tx = optax.adam(1e-3)
     state = create_train_state(init_model(jax.random.key(0), cfg), tx, jax.random.key(1))
@@ -262,7 +268,8 @@ def allocator_setting(points: int, tuples: int, steps: int, mode: str) -> dict:
         state, m = step(state, batch)
     jax.block_until_ready(m)
     wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
-    return {"mode": mode, "applied": applied is not None, "points": points, "batch": 3 * tuples,
+    return {"mode": mode, "compute_dtype": compute_dtype, "applied": applied is not None, "points": points,
+            "batch": 3 * tuples,
             "step_ms": 1e3 * wall / steps, "user_ms": 1e3 * (r1.ru_utime - r0.ru_utime) / steps,
             "sys_ms": 1e3 * (r1.ru_stime - r0.ru_stime) / steps, "faults": (r1.ru_minflt - r0.ru_minflt) / steps,
             "peak_rss_mib": harness.maxrss_mib(), "loss": float(m["loss"])}
@@ -293,6 +300,30 @@ def allocator_cmd(args):
     return rows
 
 
+def precision_cmd(args):
+    rows = []
+    for n in args.points:
+        for r in range(args.rounds):
+            pair = {d: harness.isolated(allocator_setting, points=n, tuples=args.tuples, steps=args.steps, mode="tuned",
+                                        compute_dtype=d) for d in ("float32", "bfloat16")}
+            for d in ("float32", "bfloat16"):
+                rows.append({**pair[d], "round": r, "ratio": pair["float32"]["step_ms"] / pair[d]["step_ms"]})
+                print(rows[-1], flush=True)
+    lines = [
+        "| point MLPs in | points | round | step ms | speed-up (float32 step / this step, same round) | user ms | peak RSS MiB | loss after the steps |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        name = "float32 (baseline)" if r["compute_dtype"] == "float32" else "bfloat16 (`compute_dtype`)"
+        lines.append(f"| {name} | {r['points']} | {r['round']} | {r['step_ms']:.0f} | {r['ratio']:.2f} | "
+                     f"{r['user_ms']:.0f} | {r['peak_rss_mib']:.0f} | {r['loss']:.6f} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.write:
+        harness.write_table("train_allocator", "precision", table, args.cmd)
+    return rows
+
+
 # ------------------------------------------------------------------------------------------ command line
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__.splitlines()[0])
@@ -315,6 +346,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--rounds", type=int, default=2)
     p.set_defaults(run=allocator_cmd)
+    p = sub.add_parser("precision", help="the train step with its point MLPs in float32 and in bfloat16")
+    p.add_argument("--points", type=int, nargs="+", default=[1024, 4096])
+    p.add_argument("--tuples", type=int, default=8)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=2)
+    p.set_defaults(run=precision_cmd)
     return ap
 
 
@@ -323,6 +360,7 @@ SMOKE = {
     "throughput": dict(points=[256], tuples=2, steps=1, no_reference=True),
     "profile": dict(points=256, tuples=2, rounds=1, models="demo"),
     "allocator": dict(points=[256], tuples=2, steps=1, rounds=1),
+    "precision": dict(points=[256], tuples=2, steps=1, rounds=1),
 }
 
 

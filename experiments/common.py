@@ -62,7 +62,7 @@ def base_config() -> ml_collections.ConfigDict:
         gem_eps=1e-6, coord_scale=10.0, layer_norm=True, yaw_invariant=False, global_projection=False,
         # Encoder options measured in docs/encoder.md (the defaults are the paper's design).
         global_pool="gem", netvlad_clusters=16, netvlad_dim=64, global_levels=(-1,), sa_conv="pointnet",
-        kp_sigma=0.4, level_ground=False,
+        kp_sigma=0.4, level_ground=False, compute_dtype="float32",
     ))
     # Per-domain preprocessing (geoadapt_jax.data.PreprocessConfig, a preset plus overrides).
     c.preprocess = ml_collections.ConfigDict(dict(

@@ -13,7 +13,7 @@ from _paths import REAL_DATA, REPO_ROOT
 RUNS = [
     ("gcc", "throughput"), ("gcc", "floor"), ("gcc", "per-query"), ("gcc", "candidate-sets"), ("gcc", "host-devices"),
     ("pseudo_labels", "scale"), ("pseudo_labels", "throughput"), ("pseudo_labels", "distributed"),
-    ("train", "throughput"), ("train", "profile"), ("train", "allocator"),
+    ("train", "throughput"), ("train", "profile"), ("train", "allocator"), ("train", "precision"),
     ("data", "voxel-pad"), ("data", "loading"), ("data", "synthetic"),
     ("index", "latency"),
     ("revisit_changes", None), ("encoder", "study"),

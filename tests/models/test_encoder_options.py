@@ -129,7 +129,32 @@ def test_default_head_keeps_its_parameter_names():
                                            (dict(global_levels=(2,)), "global_levels"),
                                            (dict(global_levels=(1, -1)), "twice"),
                                            (dict(global_levels=()), "global_levels"),
-                                           (dict(sa_conv="kp"), "sa_conv")])
+                                           (dict(sa_conv="kp"), "sa_conv"),
+                                           (dict(compute_dtype="float16"), "compute_dtype")])
 def test_bad_head_config(fields, match):
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(ModelConfig.tiny(), **fields)
+
+
+@pytest.mark.parametrize("fields", [dict(), dict(sa_conv="kpconv"), dict(global_levels=(0, 1), global_pool="netvlad",
+                                                                       netvlad_clusters=4)])
+def test_bfloat16_point_mlps_close_to_float32_control_not_equal(fields):
+    # Mixed precision: the same float32 parameters, the point MLPs computed in bfloat16. The
+    # outputs stay float32, near the float32 model's (bfloat16 keeps 8 bits of mantissa), padding
+    # still cannot leak in; control: they are not the float32 outputs, so bfloat16 really ran.
+    cfg32 = dataclasses.replace(ModelConfig.tiny(num_points=64), **fields)
+    cfg16 = dataclasses.replace(cfg32, compute_dtype="bfloat16")
+    params = init_model(jax.random.key(1), cfg32)
+    assert all(x.dtype == np.float32 for x in jax.tree.leaves(init_model(jax.random.key(1), cfg16)))
+    rng = np.random.default_rng(3)
+    xyz = (rng.normal(size=(2, 64, 3)) * [10, 10, 1]).astype(np.float32)
+    mask = np.arange(64)[None].repeat(2, 0) < np.array([[50], [64]])
+    o32, o16 = embed(params, cfg32, xyz, mask), embed(params, cfg16, xyz, mask)
+    for key in ("global", "local"):
+        a, b = np.asarray(o32[key]), np.asarray(o16[key])
+        assert b.dtype == np.float32 and np.all(np.isfinite(b))
+        rel = np.linalg.norm(b - a) / np.linalg.norm(a)
+        assert 0 < rel < 0.05, (key, rel)
+    junk = xyz.copy()
+    junk[0, 50:] = 1e4
+    np.testing.assert_array_equal(np.asarray(embed(params, cfg16, junk, mask)["global"]), np.asarray(o16["global"]))

@@ -61,6 +61,10 @@ class ModelConfig:
       yaw_invariant, the inputs no longer change with the sensor's roll, pitch and mounting
       height either. Distances between points are kept, so the neighbourhoods are the same and
       every output row still belongs to the same input point.
+    compute_dtype: "float32" (default) or "bfloat16": the arithmetic of every point MLP (the
+      set-abstraction, feature-propagation and global-head MLPs, KPConv's weights) in that
+      dtype, parameters and everything else (geometry, pooling, losses) in float32: mixed
+      precision.
     """
 
     num_points: int = 1024
@@ -88,6 +92,7 @@ class ModelConfig:
     sa_conv: str = "pointnet"
     kp_sigma: float = 0.4
     level_ground: bool = False
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         for name in ("sa_centres", "sa_k", "sa_radius", "sa_mlps", "fp_mlps", "global_mlp", "global_levels"):
@@ -101,6 +106,8 @@ class ModelConfig:
             )
         if self.sa_conv not in ("pointnet", "kpconv"):
             raise ValueError(f"ModelConfig: sa_conv must be 'pointnet' or 'kpconv'; got {self.sa_conv!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"ModelConfig: compute_dtype must be 'float32' or 'bfloat16'; got {self.compute_dtype!r}")
         if self.global_pool not in ("gem", "netvlad"):
             raise ValueError(f"ModelConfig: global_pool must be 'gem' or 'netvlad'; got {self.global_pool!r}")
         if not self.global_levels or any(not -levels <= int(i) < levels for i in self.global_levels):
@@ -111,6 +118,13 @@ class ModelConfig:
         sizes = (self.num_points,) + tuple(self.sa_centres)
         if any(b > a for a, b in zip(sizes, sizes[1:])):
             raise ValueError(f"ModelConfig: centres must not grow from level to level; got num_points then {sizes[1:]}")
+
+    @property
+    def mlp_dtype(self):
+        """The point MLPs' compute dtype for Flax (None: float32, as their inputs)."""
+        import jax.numpy as jnp
+
+        return None if self.compute_dtype == "float32" else jnp.dtype(self.compute_dtype)
 
     @classmethod
     def from_config(cls, cd: Any) -> "ModelConfig":

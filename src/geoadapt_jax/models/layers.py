@@ -10,7 +10,7 @@ interpolation weight invalid entries by zero, and invalid output rows are set to
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -71,22 +71,27 @@ def masked_max(x: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
 
 
 class SharedMLP(nn.Module):
-    """Dense layers applied to every point independently (ReLU, optional LayerNorm)."""
+    """Dense layers applied to every point independently (ReLU, optional LayerNorm).
+
+    dtype: None (float32, as the inputs) or a compute dtype such as bfloat16 for the layers'
+    arithmetic (parameters stay float32; the output is cast back to float32).
+    """
 
     widths: Sequence[int]
     layer_norm: bool = True
     final_activation: bool = True
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x):
         for i, w in enumerate(self.widths):
-            x = nn.Dense(w, name=f"dense_{i}")(x)
+            x = nn.Dense(w, dtype=self.dtype, name=f"dense_{i}")(x)
             last = i == len(self.widths) - 1
             if not last or self.final_activation:
                 if self.layer_norm:
-                    x = nn.LayerNorm(name=f"norm_{i}")(x)
+                    x = nn.LayerNorm(dtype=self.dtype, name=f"norm_{i}")(x)
                 x = nn.relu(x)
-        return x
+        return x if self.dtype is None else x.astype(jnp.float32)
 
 
 def yaw_invariant_offsets(rel: jax.Array, centres: jax.Array) -> jax.Array:
@@ -134,6 +139,7 @@ class KPConv(nn.Module):
 
     features: int
     sigma: float = 0.4
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, rel, feat, valid):
@@ -147,7 +153,7 @@ class KPConv(nn.Module):
         agg = jnp.einsum("bskp,bskc->bspc", infl, feat)
         count = jnp.maximum(jnp.sum(v, axis=2), 1.0)[..., None]  # [B, S, 1, 1]
         agg = (agg / count).reshape(agg.shape[:2] + (-1,))
-        out = nn.Dense(self.features, name="weights")(agg)
+        out = nn.Dense(self.features, dtype=self.dtype, name="weights")(agg).astype(jnp.float32)
         return jnp.where(jnp.any(valid, axis=-1)[..., None], out, 0.0)
 
 
@@ -174,6 +180,7 @@ class SetAbstraction(nn.Module):
     yaw_invariant: bool = False
     conv: str = "pointnet"
     kp_sigma: float = 0.4
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, xyz, mask, feat):
@@ -188,14 +195,14 @@ class SetAbstraction(nn.Module):
         h = jnp.concatenate([rel, take(feat, nidx)], axis=-1)
         cmask = cvalid & jnp.any(nvalid, axis=-1)
         if self.conv == "kpconv":
-            out = KPConv(self.widths[0], self.kp_sigma, name="kpconv")(rel, h, nvalid)
+            out = KPConv(self.widths[0], self.kp_sigma, dtype=self.dtype, name="kpconv")(rel, h, nvalid)
             if self.layer_norm:
                 out = nn.LayerNorm(name="kpconv_norm")(out)
             out = nn.relu(out)
             if len(self.widths) > 1:
-                out = SharedMLP(self.widths[1:], self.layer_norm, name="mlp")(out)
+                out = SharedMLP(self.widths[1:], self.layer_norm, dtype=self.dtype, name="mlp")(out)
         else:
-            h = SharedMLP(self.widths, self.layer_norm, name="mlp")(h)
+            h = SharedMLP(self.widths, self.layer_norm, dtype=self.dtype, name="mlp")(h)
             out = masked_max(h, nvalid, axis=2)
         centres = jnp.where(cmask[..., None], centres, 0.0)
         return centres, cmask, jnp.where(cmask[..., None], out, 0.0)
@@ -211,13 +218,15 @@ class FeaturePropagation(nn.Module):
     widths: Sequence[int]
     k: int = 3
     layer_norm: bool = True
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, fine_xyz, fine_mask, skip, coarse_xyz, coarse_mask, coarse_feat):
         idx, w = jax.vmap(functools.partial(interpolation_weights, k=self.k))(fine_xyz, coarse_xyz, coarse_mask)
         gathered = jax.vmap(lambda a, i: a[i])(coarse_feat, idx)  # [B, N, k, Cc]
         interp = jnp.sum(gathered * w[..., None], axis=2)
-        h = SharedMLP(self.widths, self.layer_norm, name="mlp")(jnp.concatenate([interp, skip], axis=-1))
+        h = SharedMLP(self.widths, self.layer_norm, dtype=self.dtype, name="mlp")(
+            jnp.concatenate([interp, skip], axis=-1))
         return jnp.where(fine_mask[..., None], h, 0.0)
 
 

@@ -39,7 +39,7 @@ class Encoder(nn.Module):
         for i in range(len(c.sa_centres)):
             xyz, mask, feat = SetAbstraction(
                 c.sa_centres[i], c.sa_k[i], c.sa_radius[i], c.sa_mlps[i], c.coord_scale, c.layer_norm,
-                c.yaw_invariant, c.sa_conv, c.kp_sigma, name=f"sa_{i}"
+                c.yaw_invariant, c.sa_conv, c.kp_sigma, dtype=c.mlp_dtype, name=f"sa_{i}"
             )(xyz, mask, feat)
             levels.append((xyz, mask, feat))
         return levels
@@ -69,7 +69,7 @@ class GlobalHead(nn.Module):
             sfx = "" if single else f"_l{i}"
             if c.global_pool == "netvlad":
                 h = SharedMLP(tuple(c.global_mlp) + (c.netvlad_dim,), c.layer_norm, final_activation=False,
-                              name="mlp" + sfx)(feat)
+                              dtype=c.mlp_dtype, name="mlp" + sfx)(feat)
                 pooled.append(NetVLAD(c.netvlad_clusters, name="netvlad" + sfx)(h, mask))
             else:
                 # GeM of non-negative (ReLU) point features before a linear map of the pooled
@@ -77,7 +77,7 @@ class GlobalHead(nn.Module):
                 # otherwise dominates GeM's output and lets batch-hard triplet training collapse.
                 relu = c.global_projection or not single
                 h = SharedMLP(tuple(c.global_mlp) + (c.global_dim,), c.layer_norm, final_activation=relu,
-                              name="mlp" + sfx)(feat)
+                              dtype=c.mlp_dtype, name="mlp" + sfx)(feat)
                 pooled.append(GeM(c.gem_p_init, c.gem_eps, name="gem" + sfx)(h, mask))
         g = jnp.concatenate(pooled, axis=-1)
         if c.global_pool == "netvlad" or c.global_projection or not single:
@@ -97,7 +97,7 @@ class LocalDecoder(nn.Module):
         for j, lvl in enumerate(range(len(levels) - 1, 0, -1)):
             cxyz, cmask, _ = levels[lvl]
             fxyz, fmask, skip = levels[lvl - 1]
-            feat = FeaturePropagation(c.fp_mlps[j], c.interp_k, c.layer_norm, name=f"fp_{j}")(
+            feat = FeaturePropagation(c.fp_mlps[j], c.interp_k, c.layer_norm, dtype=c.mlp_dtype, name=f"fp_{j}")(
                 fxyz, fmask, skip, cxyz, cmask, feat
             )
         local = nn.Dense(c.local_dim, name="head")(feat)
