@@ -15,7 +15,8 @@ the last bit: where memory comes from does not change what is computed.
   - ``M_TRIM_THRESHOLD`` 2 GiB - 1: freed memory at the top of the heap stays mapped.
 
 The cost: the process keeps its high-water mark of heap memory instead of giving it back
-between steps (the demo's peak resident memory is that of its largest step either way). Call
+between steps, and a single heap fragments more (the demo's peak resident memory rose from
+2.7 GB to 3.5-3.6 GB; benchmarks/RESULTS.md, "demo"). Call
 it first thing in a process, before JAX has run anything (its threads keep the arena they
 first allocate from); ``python -m experiments.run``, the ``geoadapt`` command and the test
 suite do. ``GEOADAPT_ALLOCATOR=system`` in the environment leaves the allocator as it is. On

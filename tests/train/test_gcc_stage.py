@@ -129,8 +129,11 @@ def test_context_rows_one_pass_equal_descriptor_then_local_passes():
     gcc_cfg = gcc.GCCConfig(num_corr=32, hidden=(8,), d_thr=1.0, context="anchor")
     pre = PreprocessConfig(voxel_size=0.0, min_range=0.0, max_range=30.0, num_points=128, capacity=4096)
     t = {"embed_batch": 8, "seed": 0, "profile_chunk": 12, "pos_radius": 3.0, "context_neg_radius": 3.0}
-    anchors, k = np.array([0, 5, 11, 17]), 3
+    anchors, k = np.array([0, 5, 11, 17, 2]), 3  # 5 x (1 + 3) >= 20 clouds: the one-pass route
     feats, labels, kept = gcc_stage._context_rows(params, model_cfg, ds, anchors, gcc_cfg, t, pre, k)
+    few, few_labels, _ = gcc_stage._context_rows(params, model_cfg, ds, anchors[:4], gcc_cfg, t, pre, k)
+    np.testing.assert_array_equal(few, feats[: 4 * k])  # the two-pass route, on four of them
+    np.testing.assert_array_equal(few_labels, labels[: 4 * k])
 
     glob = embed_clouds(params, model_cfg, ds, np.arange(len(ds)), pre, batch_size=8, seed=0, with_local=False,
                         keep_clouds=False)["global"]

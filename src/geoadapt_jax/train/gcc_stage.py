@@ -198,17 +198,29 @@ def _context_rows(model_params, model_cfg, ds, anchors, gcc_cfg, t, pre_cfg, k):
     k = int(min(k, len(ds) - 1))
     if len(anchors) == 0 or k < 1:
         return np.zeros((0, classifier.input_width(gcc_cfg)), np.float32), np.zeros((0,), np.int64), np.zeros((0,), bool)
-    # One pass over every cloud gives the descriptors to retrieve with and the local features of
-    # the candidates (nearly every cloud is one): a cloud's embedding does not depend on the
-    # batch it is in, nor on with_local, so this equals a descriptor pass followed by a local
-    # pass over the candidates, bit for bit (tests/test_gcc_stage.py), for one forward pass.
+    # When the anchors and their candidates can cover the dataset (every anchor, the default),
+    # one pass over every cloud gives both the descriptors to retrieve with and the local
+    # features: a cloud's embedding depends neither on the batch it is in nor on with_local, so
+    # this equals a descriptor pass followed by a local pass over the candidates, bit for bit
+    # (tests/train/test_gcc_stage.py). With few anchors (max_anchors) only the candidates'
+    # clouds are kept with their local features, as that second pass.
+    anchors = np.asarray(anchors, np.int64)
+    one_pass = len(anchors) * (k + 1) >= len(ds)
     e = embed_clouds(model_params, model_cfg, ds, np.arange(len(ds)), pre_cfg, batch_size=int(t["embed_batch"]),
-                     seed=int(t["seed"]), with_local=True, keep_clouds=True)
+                     seed=int(t["seed"]), with_local=one_pass, keep_clouds=one_pass)
     idx, _ = pl.retrieve_topk(e["global"], k=k)
     cand = np.asarray(idx)[anchors]  # [A, K]
-    xyz, mask, local = e["xyz"], e["mask"], e["local"]
+    if one_pass:
+        xyz, mask, local = e["xyz"], e["mask"], e["local"]
+        where = np.arange(len(ds))
+    else:
+        needed = np.unique(np.concatenate([anchors, cand.ravel()]))
+        xyz, mask, local = _embed_clouds(model_params, model_cfg, ds, needed, pre_cfg, int(t["embed_batch"]),
+                                         t["seed"])
+        where = np.full(len(ds), -1, np.int64)
+        where[needed] = np.arange(needed.size)
     # Whole anchors per call (about profile_chunk pairs), so each anchor's share is done once.
-    rows = np.concatenate([np.asarray(anchors, np.int64)[:, None], cand], axis=1)  # [A, 1 + K]
+    rows = np.concatenate([where[anchors][:, None], where[cand]], axis=1)  # [A, 1 + K]
     fn = jax.jit(batched.candidate_set_profiles, static_argnums=(2,))
     prof, score = _pair_calls(fn, xyz, mask, local, rows, gcc_cfg, max(1, int(t["profile_chunk"]) // k), sets=True)
     feats = np.asarray(classifier.context_features(prof, score))
