@@ -275,53 +275,50 @@ def allocator_setting(points: int, tuples: int, steps: int, mode: str, compute_d
             "peak_rss_mib": harness.maxrss_mib(), "loss": float(m["loss"])}
 
 
-def allocator_cmd(args):
+def _alternating_rows(args, settings: dict) -> list:
+    """Rows of `allocator_setting` over args.points x args.rounds, each of the two ``settings``
+    ({label: keyword arguments}, the baseline first) in its own fresh process, alternating; a
+    row's "ratio" is the baseline's step time over its own in the same round."""
     rows = []
+    base = next(iter(settings))
     for n in args.points:
         for r in range(args.rounds):
-            pair = {mode: harness.isolated(allocator_setting, points=n, tuples=args.tuples, steps=args.steps, mode=mode)
-                    for mode in ("system", "tuned")}
-            for mode in ("system", "tuned"):
-                rows.append({**pair[mode], "round": r, "ratio": pair["system"]["step_ms"] / pair[mode]["step_ms"]})
+            pair = {label: harness.isolated(allocator_setting, points=n, tuples=args.tuples, steps=args.steps, **kw)
+                    for label, kw in settings.items()}
+            for label in settings:
+                rows.append({**pair[label], "label": label, "round": r,
+                             "ratio": pair[base]["step_ms"] / pair[label]["step_ms"]})
                 print(rows[-1], flush=True)
-    lines = [
-        "| allocator | points | round | step ms | speed-up (baseline step / this step, same round) | user ms | kernel ms | page faults a step | peak RSS MiB | loss |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        name = "glibc as it comes (baseline)" if r["mode"] == "system" else "tune_allocator()"
-        lines.append(f"| {name} | {r['points']} | {r['round']} | {r['step_ms']:.0f} | {r['ratio']:.2f} | "
-                     f"{r['user_ms']:.0f} | {r['sys_ms']:.0f} | {r['faults']:,.0f} | {r['peak_rss_mib']:.0f} | "
-                     f"{r['loss']:.6f} |")
+    return rows
+
+
+def _emit_rows(args, marker: str, header: str, cells, rows) -> list:
+    lines = [header, "|" + "---|" + "---:|" * (header.count("|") - 2)]
+    lines += [f"| {r['label']} | {r['points']} | {r['round']} | {r['step_ms']:.0f} | {r['ratio']:.2f} | {cells(r)} |"
+              for r in rows]
     table = "\n".join(lines)
     print(table)
     if args.write:
-        harness.write_table("train_allocator", "allocator", table, args.cmd)
+        harness.write_table("train_allocator", marker, table, args.cmd)
     return rows
+
+
+def allocator_cmd(args):
+    rows = _alternating_rows(args, {"glibc as it comes (baseline)": dict(mode="system"),
+                                    "tune_allocator()": dict(mode="tuned")})
+    header = ("| allocator | points | round | step ms | speed-up (baseline step / this step, same round) | user ms | "
+              "kernel ms | page faults a step | peak RSS MiB | loss |")
+    return _emit_rows(args, "allocator", header, lambda r: f"{r['user_ms']:.0f} | {r['sys_ms']:.0f} | "
+                      f"{r['faults']:,.0f} | {r['peak_rss_mib']:.0f} | {r['loss']:.6f}", rows)
 
 
 def precision_cmd(args):
-    rows = []
-    for n in args.points:
-        for r in range(args.rounds):
-            pair = {d: harness.isolated(allocator_setting, points=n, tuples=args.tuples, steps=args.steps, mode="tuned",
-                                        compute_dtype=d) for d in ("float32", "bfloat16")}
-            for d in ("float32", "bfloat16"):
-                rows.append({**pair[d], "round": r, "ratio": pair["float32"]["step_ms"] / pair[d]["step_ms"]})
-                print(rows[-1], flush=True)
-    lines = [
-        "| point MLPs in | points | round | step ms | speed-up (float32 step / this step, same round) | user ms | peak RSS MiB | loss after the steps |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        name = "float32 (baseline)" if r["compute_dtype"] == "float32" else "bfloat16 (`compute_dtype`)"
-        lines.append(f"| {name} | {r['points']} | {r['round']} | {r['step_ms']:.0f} | {r['ratio']:.2f} | "
-                     f"{r['user_ms']:.0f} | {r['peak_rss_mib']:.0f} | {r['loss']:.6f} |")
-    table = "\n".join(lines)
-    print(table)
-    if args.write:
-        harness.write_table("train_allocator", "precision", table, args.cmd)
-    return rows
+    rows = _alternating_rows(args, {"float32 (baseline)": dict(mode="tuned", compute_dtype="float32"),
+                                    "bfloat16 (`compute_dtype`)": dict(mode="tuned", compute_dtype="bfloat16")})
+    header = ("| point MLPs in | points | round | step ms | speed-up (float32 step / this step, same round) | user ms | "
+              "peak RSS MiB | loss after the steps |")
+    return _emit_rows(args, "precision", header,
+                      lambda r: f"{r['user_ms']:.0f} | {r['peak_rss_mib']:.0f} | {r['loss']:.6f}", rows)
 
 
 # ------------------------------------------------------------------------------------------ command line
