@@ -121,14 +121,15 @@ def rss_mib() -> float:
 class PeakRSS:
     """Peak resident memory (MiB) while the block runs, sampled every 2 ms by a thread: ``peak``,
     ``base`` (at entry) and ``delta`` = peak - base (the process-lifetime ru_maxrss would include
-    warm-up and compilation). The heap's free memory is given back first
-    (``allocator.release_free_memory``), so that a process whose allocator keeps freed memory
-    (``allocator.tune_allocator``) shows the block's growth too."""
+    warm-up and compilation). In a process whose allocator keeps freed memory
+    (``allocator.tune_allocator``) the heap's free memory is given back first
+    (``allocator.release_free_memory``), so that the block's growth shows."""
 
     def __enter__(self):
-        from geoadapt_jax.allocator import release_free_memory
+        from geoadapt_jax.allocator import is_tuned, release_free_memory
 
-        release_free_memory()
+        if is_tuned():
+            release_free_memory()
         self.base = self.peak = rss_mib()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)

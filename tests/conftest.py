@@ -17,9 +17,9 @@ import os
 import pathlib
 
 # Must happen before jax initialises its backends.
-from geoadapt_jax.allocator import tune_allocator  # noqa: E402
-
-tune_allocator()  # as the entry points do: XLA's buffers stay mapped between calls
+# The suite, and the runs it starts, keep glibc's allocator as it comes: the entry points' tuned
+# allocator (geoadapt_jax.allocator) is tested in processes of its own (tests/test_allocator.py).
+os.environ.setdefault("GEOADAPT_ALLOCATOR", "system")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:

@@ -70,25 +70,39 @@ def test_cli_reports_a_bad_setting_in_one_line(monkeypatch, capsys):
     assert err.startswith("geoadapt describe: GEOADAPT_ALLOCATOR must be") and "Traceback" not in err
 
 
+RELEASE_PROBE = r"""
+import json, os
+from geoadapt_jax import allocator
+allocator.tune_allocator()
+import numpy as np
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+def growth_of_alloc():
+    r0 = rss()
+    a = np.ones(64 << 20, np.uint8)
+    grew = rss() - r0
+    del a
+    return grew
+
+growth_of_alloc()
+kept = growth_of_alloc()
+released = allocator.release_free_memory()
+print(json.dumps({"tuned": allocator.is_tuned(), "kept": kept, "released": released, "after": growth_of_alloc()}))
+"""
+
+
 @pytest.mark.skipif(allocator._libc() is None, reason="needs glibc (malloc_trim)")
 def test_release_free_memory_makes_growth_measurable_again():
-    # Under the tuned allocator (this suite's), a freed 64 MiB block stays resident, so the same
-    # allocation again adds no resident memory; after release_free_memory() it adds its 64 MiB.
-    import numpy as np
-
-    def rss():
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-    def growth_of_alloc():
-        r0 = rss()
-        a = np.ones(64 << 20, np.uint8)
-        grew = rss() - r0
-        del a
-        return grew
-
-    growth_of_alloc()
-    kept = growth_of_alloc()
-    assert allocator.release_free_memory() is True
-    released = growth_of_alloc()
-    assert kept < 8 << 20 and released > 48 << 20
+    # Under the tuned allocator a freed 64 MiB block stays resident, so the same allocation
+    # again adds no resident memory; after release_free_memory() it adds its 64 MiB again.
+    env = {**os.environ, allocator.ENV_VAR: "tuned"}
+    out = subprocess.run([sys.executable, "-c", RELEASE_PROBE], env=env, cwd=REPO_ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["tuned"] and r["released"]
+    assert r["kept"] < 8 << 20 and r["after"] > 48 << 20
+    assert not allocator.is_tuned()  # this suite's own process keeps glibc as it comes

@@ -40,7 +40,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from geoadapt_jax import io
-from geoadapt_jax.allocator import release_free_memory
+from geoadapt_jax.allocator import is_tuned, release_free_memory
 from geoadapt_jax.data import safe_pickle
 
 FAST_EXAMPLES = 120
@@ -86,9 +86,10 @@ def _rss_kb() -> int | None:
 
 
 def _reset_hwm() -> bool:
-    # The suite runs with glibc keeping freed memory (geoadapt_jax.allocator): give it back first,
-    # or an input's allocations would reuse resident pages and its growth would not show.
-    release_free_memory()
+    # Where glibc keeps freed memory (geoadapt_jax.allocator tuned), give it back first, or an
+    # input's allocations would reuse resident pages and its growth would not show.
+    if is_tuned():
+        release_free_memory()
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")  # resets the peak resident set size (VmHWM) to the current one

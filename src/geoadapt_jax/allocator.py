@@ -18,14 +18,15 @@ The cost: the process keeps its high-water mark of heap memory instead of giving
 between steps, and a single heap fragments more (the demo's peak resident memory rose from
 2.7 GB to 3.5-3.6 GB; benchmarks/RESULTS.md, "demo"). Call
 it first thing in a process, before JAX has run anything (its threads keep the arena they
-first allocate from); ``python -m experiments.run``, the ``geoadapt`` command and the test
-suite do. ``GEOADAPT_ALLOCATOR=system`` in the environment leaves the allocator as it is. On
+first allocate from); ``python -m experiments.run`` and the ``geoadapt`` command do (the
+test suite keeps glibc as it comes and tests the setting in processes of its own). ``GEOADAPT_ALLOCATOR=system`` in the environment leaves the allocator as it is. On
 a C library without ``mallopt`` (not glibc) it does nothing.
 
 Memory that is kept this way is not resident-new when it is reused, so a measurement of how
 much a piece of code makes the process grow (peak resident set size) sees only what exceeds
 the kept heap; ``release_free_memory()`` (glibc's ``malloc_trim(0)``) gives the free memory
-back first, as the tests' memory bounds on the readers do.
+back first (where ``is_tuned()``), as the readers' memory bounds and the benchmarks' ``PeakRSS``
+do.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["ENV_VAR", "SETTINGS", "release_free_memory", "tune_allocator"]
+__all__ = ["ENV_VAR", "SETTINGS", "is_tuned", "release_free_memory", "tune_allocator"]
 
 ENV_VAR = "GEOADAPT_ALLOCATOR"
 
@@ -90,3 +91,8 @@ def release_free_memory() -> bool:
         return False
     lib.malloc_trim(ctypes.c_size_t(0))
     return True
+
+
+def is_tuned() -> bool:
+    """Whether ``tune_allocator`` applied its settings in this process."""
+    return _applied is not None
