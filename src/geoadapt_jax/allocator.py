@@ -16,11 +16,12 @@ the last bit: where memory comes from does not change what is computed.
 
 The cost: the process keeps its high-water mark of heap memory instead of giving it back
 between steps, and a single heap fragments more (the demo's peak resident memory rose from
-2.7 GB to 3.5-3.6 GB; benchmarks/RESULTS.md, "demo"). Call
-it first thing in a process, before JAX has run anything (its threads keep the arena they
-first allocate from); ``python -m experiments.run`` and the ``geoadapt`` command do (the
-test suite keeps glibc as it comes and tests the setting in processes of its own). ``GEOADAPT_ALLOCATOR=system`` in the environment leaves the allocator as it is. On
-a C library without ``mallopt`` (not glibc) it does nothing.
+2.7 GB to 3.5-3.6 GB; benchmarks/RESULTS.md, "demo"). Call it first thing in a process,
+before JAX has run anything (its threads keep the arena they first allocate from);
+``python -m experiments.run`` and the ``geoadapt`` command do (the test suite keeps glibc as
+it comes and tests the setting in processes of its own). ``GEOADAPT_ALLOCATOR=system`` in
+the environment leaves the allocator as it is. On a C library without ``mallopt`` (not
+glibc) it does nothing.
 
 Memory that is kept this way is not resident-new when it is reused, so a measurement of how
 much a piece of code makes the process grow (peak resident set size) sees only what exceeds
