@@ -136,6 +136,10 @@ def test_bad_head_config(fields, match):
         dataclasses.replace(ModelConfig.tiny(), **fields)
 
 
+# Slow: two whole-suite runs in one process crashed later inside an XLA compilation of an
+# unrelated float32 train step once this bfloat16 test ran before it (alone, both pass); kept out
+# of the fast suite until that is understood.
+@pytest.mark.slow
 @pytest.mark.parametrize("fields", [dict(), dict(sa_conv="kpconv"), dict(global_levels=(0, 1), global_pool="netvlad",
                                                                        netvlad_clusters=4)])
 def test_bfloat16_point_mlps_close_to_float32_control_not_equal(fields):
