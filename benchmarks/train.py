@@ -337,18 +337,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--models", default="demo,real")
     p.set_defaults(run=profile_cmd)
-    p = sub.add_parser("allocator", help="the train step with glibc's allocator as it comes and tuned")
-    p.add_argument("--points", type=int, nargs="+", default=[1024, 4096])
-    p.add_argument("--tuples", type=int, default=8)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--rounds", type=int, default=2)
-    p.set_defaults(run=allocator_cmd)
-    p = sub.add_parser("precision", help="the train step with its point MLPs in float32 and in bfloat16")
-    p.add_argument("--points", type=int, nargs="+", default=[1024, 4096])
-    p.add_argument("--tuples", type=int, default=8)
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--rounds", type=int, default=2)
-    p.set_defaults(run=precision_cmd)
+    for name, run, text in (("allocator", allocator_cmd, "the train step with glibc's allocator as it comes and tuned"),
+                            ("precision", precision_cmd, "the train step with its point MLPs in float32 and in bfloat16")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--points", type=int, nargs="+", default=[1024, 4096])
+        p.add_argument("--tuples", type=int, default=8)
+        p.add_argument("--steps", type=int, default=10)
+        p.add_argument("--rounds", type=int, default=2)
+        p.set_defaults(run=run)
     return ap
 
 
