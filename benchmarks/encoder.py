@@ -11,8 +11,9 @@ each, the pipeline itself (`python -m experiments.run`, one subprocess) pre-trai
 simulated source and re-trains on the target with its ground truth (`--stages=supervised`:
 the supervised bound of the README's tables, the stage that says what the encoder can learn
 on the target at all); a lever that changes neither the model nor pre-training reuses the
-"base" lever's pre-trained model (its bundle and stage marker are copied, so that stage is
-not run again). The bundles the stages wrote are then evaluated here as the evaluate stage
+pre-trained model of the lever it builds on ("base", or "multiscale" for the combinations;
+its bundle and stage marker are copied, so that stage is not run again, and the lever it
+builds on runs first even when not asked for). The bundles the stages wrote are then evaluated here as the evaluate stage
 evaluates them (the target's protocol, `eval.analysis.evaluate_method`): "source only" (the
 pre-trained model) and "supervised". With ``--with-adapt`` each lever also runs the GCC,
 pseudo-labelling and GeoAdapt stages (`--stages=gcc,pseudo_label,adapt,supervised`) and the
@@ -38,30 +39,38 @@ import tempfile
 
 from benchmarks import harness
 
-# name -> (what changes, --config overrides, reuses base's pre-training)
+# name -> (what changes, --config overrides, the lever whose pre-training it reuses or None)
 LEVERS = {
     "base": ("the demo's model and schedule (1,024 points, GeM, 5 x 100 pre-training, 3 x 80 re-training steps)",
-             [], False),
+             [], None),
     "adapt_x4": ("re-training 4 x longer (12 x 80 steps)",
-                 ["--config.adapt.epochs=12", "--config.adapt.decay_epochs=(9,)"], True),
+                 ["--config.adapt.epochs=12", "--config.adapt.decay_epochs=(9,)"], "base"),
     "adapt_x10": ("re-training 10 x longer (10 x 240 steps)",
                   ["--config.adapt.epochs=10", "--config.adapt.decay_epochs=(8,)",
-                   "--config.adapt.steps_per_epoch=240"], True),
+                   "--config.adapt.steps_per_epoch=240"], "base"),
     "netvlad": ("NetVLAD head (16 clusters of 64-d features) instead of GeM",
-                ["--config.model.global_pool=netvlad"], False),
+                ["--config.model.global_pool=netvlad"], None),
     "multiscale": ("global head on both set-abstraction levels (256 and 64 centres), pooled and concatenated",
-                   ["--config.model.global_levels=(0,1)"], False),
+                   ["--config.model.global_levels=(0,1)"], None),
     "kpconv": ("kernel-point convolutions (15 rigid kernel points) instead of the shared MLP + max-pool of each level",
-               ["--config.model.sa_conv=kpconv"], False),
+               ["--config.model.sa_conv=kpconv"], None),
     "points_2048": ("2,048 points (512 / 128 centres)",
                     ["--config.model.num_points=2048", "--config.model.sa_centres=(512,128)",
                      "--config.preprocess.source.num_points=2048", "--config.preprocess.target.num_points=2048"],
-                    False),
+                    None),
     "pretrain_x4": ("pre-training 4 x longer (20 x 100 steps)",
-                    ["--config.pretrain.epochs=20", "--config.pretrain.decay_epochs=(16,)"], False),
+                    ["--config.pretrain.epochs=20", "--config.pretrain.decay_epochs=(16,)"], None),
     "level_ground": ("ground-levelled inputs: each cloud's ground plane fitted, the cloud rotated level and put at "
                      "z = 0 before the yaw-invariant features (roll, pitch and mounting height taken out)",
-                     ["--config.model.level_ground=true"], False),
+                     ["--config.model.level_ground=true"], None),
+    # Combinations: the multi-scale head (the one lever that lifted every row on the forest) with
+    # longer re-training, on the multiscale lever's pre-trained model.
+    "multiscale_adapt_x4": ("multi-scale head and re-training 4 x longer (12 x 80 steps)",
+                            ["--config.model.global_levels=(0,1)", "--config.adapt.epochs=12",
+                             "--config.adapt.decay_epochs=(9,)"], "multiscale"),
+    "multiscale_adapt_x10": ("multi-scale head and re-training 10 x longer (10 x 240 steps)",
+                             ["--config.model.global_levels=(0,1)", "--config.adapt.epochs=10",
+                              "--config.adapt.decay_epochs=(8,)", "--config.adapt.steps_per_epoch=240"], "multiscale"),
 }
 
 TARGETS = {
@@ -74,6 +83,23 @@ TARGETS = {
 
 def _split(value: str) -> list[str]:
     return [v for v in value.split(",") if v]
+
+
+def ordered_levers(levers: list[str]) -> list[str]:
+    """The levers asked for, each preceded by the lever whose pre-training it reuses (added when
+    not asked for), every lever once: a lever is trained after the one it copies from."""
+    out: list[str] = []
+
+    def visit(name: str) -> None:
+        if name in out:
+            return
+        if LEVERS[name][2] is not None:
+            visit(LEVERS[name][2])
+        out.append(name)
+
+    for n in levers:
+        visit(n)
+    return out
 
 
 def train_lever(config_arg: str, overrides: list[str], workdir: pathlib.Path, reuse: pathlib.Path | None,
@@ -187,9 +213,7 @@ def study(args) -> list:
     unknown = [n for n in levers if n not in LEVERS]
     if unknown:
         raise SystemExit(f"benchmarks.encoder: unknown levers {unknown}; known: {sorted(LEVERS)}")
-    if any(LEVERS[n][2] for n in levers) and "base" not in levers:
-        levers = ["base"] + levers  # the levers that reuse its pre-training need it
-    levers = sorted(levers, key=lambda n: n != "base")
+    levers = ordered_levers(levers)
     if args.smoke:  # a fresh folder each time, with the smoke worlds in it
         args.root = tempfile.mkdtemp(prefix="geoadapt_encoder_smoke_")
         extra += [f"--config.source.root={args.root}/data", f"--config.target.root={args.root}/data"]
@@ -201,7 +225,7 @@ def study(args) -> list:
         wd = root / name
         print(f"[encoder] {args.target} lever {name}: {what}", flush=True)
         stages = "gcc,pseudo_label,adapt,supervised" if args.with_adapt else "supervised"
-        train_lever(config_arg, overrides, wd, root / "base" if reuse else None, stages)
+        train_lever(config_arg, overrides, wd, None if reuse is None else root / reuse, stages)
         r = cached_evaluation(wd)
         m = stage_minutes(wd)
         rows.append((name, what, m, holdout_recall(wd), r, pseudo_label_quality(wd) if args.with_adapt else None))
