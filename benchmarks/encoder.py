@@ -13,8 +13,8 @@ the supervised bound of the README's tables, the stage that says what the encode
 on the target at all); a lever that changes neither the model nor pre-training reuses the
 pre-trained model of the lever it builds on ("base", or "multiscale" for the combinations;
 its bundle and stage marker are copied, so that stage is not run again, and the lever it
-builds on runs first even when not asked for). The bundles the stages wrote are then evaluated here as the evaluate stage
-evaluates them (the target's protocol, `eval.analysis.evaluate_method`): "source only" (the
+builds on runs first even when not asked for). The bundles the stages wrote are then
+evaluated here as the evaluate stage evaluates them (the target's protocol, `eval.analysis.evaluate_method`): "source only" (the
 pre-trained model) and "supervised". With ``--with-adapt`` each lever also runs the GCC,
 pseudo-labelling and GeoAdapt stages (`--stages=gcc,pseudo_label,adapt,supervised`) and the
 table gains GeoAdapt's R@1 and those stages' minutes: what the lever is worth to the method, not
