@@ -269,7 +269,9 @@ def study(args) -> list:
     return rows
 
 
-SMOKE = {"study": dict(target="smoke", levers="base,adapt_x4", with_adapt=True, smoke_overrides=["--config.adapt.steps_per_epoch=2", "--config.adapt.epochs=2",
+# The smoke run takes a combination: its lever's pre-training (multiscale, not asked for) is
+# trained first and reused, as a lever reusing the base's is.
+SMOKE = {"study": dict(target="smoke", levers="base,multiscale_adapt_x4", with_adapt=True, smoke_overrides=["--config.adapt.steps_per_epoch=2", "--config.adapt.epochs=2",
                                         "--config.adapt.decay_epochs=()"])}
 
 

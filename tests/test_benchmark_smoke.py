@@ -32,6 +32,11 @@ def test_smoke(topic, measurement):
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     if measurement == "per-query":  # a sentence
         assert "pairs/s" in res.stdout, res.stdout[-2000:]
+    elif (topic, measurement) == ("encoder", "study"):  # the combination, after the lever it builds on
+        rows = [[c.strip() for c in line.split("|")[1:-1]] for line in res.stdout.splitlines() if line.startswith("| ")]
+        assert [r[0] for r in rows[-3:]] == ["base", "multiscale", "multiscale_adapt_x4"], res.stdout[-2000:]
+        # Pre-training ran for base and multiscale only: the combination reused multiscale's.
+        assert res.stdout.count("stage pretrain:") == 2, res.stdout[-2000:]
     elif (topic, measurement) == ("pseudo_labels", "throughput"):  # indented lines, recorded as a code block
         assert "end-to-end pseudo-labelling" in res.stdout and "clouds/s" in res.stdout, res.stdout[-2000:]
     else:  # every other benchmark prints a Markdown table
