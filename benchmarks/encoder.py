@@ -22,9 +22,11 @@ only to the encoder. Training minutes are the stages' own wall-clock seconds fro
 (`stages/<stage>.json`), on this machine's cores; a reused pre-training counts with its own
 minutes.
 
-Targets: ``kitti_bev:05`` / ``kitti_bev:02`` (experiments/synthetic_urban_to_kitti_bev.py,
-with the version-1 simulated source as in the README's real-target table), ``forest``
-(experiments/synthetic_urban_to_forest.py, the embedded default), ``smoke`` (its :smoke).
+Targets: ``kitti_bev:05`` / ``kitti_bev:02`` (experiments/synthetic_urban_to_kitti_bev.py
+``:05,short`` / ``:02,short``, with the version-1 simulated source as in the README's real-target
+table), ``forest`` (experiments/synthetic_urban_to_forest.py``:short``, the embedded default's
+worlds), ``smoke`` (its :smoke). The levers change the short config (one-level GeM head, 3 x 80
+re-training steps); the demo's own config is the ``multiscale_adapt_x6`` lever.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from benchmarks import harness
 
 # name -> (what changes, --config overrides, the lever whose pre-training it reuses or None)
 LEVERS = {
-    "base": ("the demo's model and schedule (1,024 points, GeM, 5 x 100 pre-training, 3 x 80 re-training steps)",
+    "base": ("the short config (1,024 points, GeM, 5 x 100 pre-training, 3 x 80 re-training steps)",
              [], None),
     "adapt_x4": ("re-training 4 x longer (12 x 80 steps)",
                  ["--config.adapt.epochs=12", "--config.adapt.decay_epochs=(9,)"], "base"),
@@ -68,6 +70,7 @@ LEVERS = {
     "multiscale_adapt_x4": ("multi-scale head and re-training 4 x longer (12 x 80 steps)",
                             ["--config.model.global_levels=(0,1)", "--config.adapt.epochs=12",
                              "--config.adapt.decay_epochs=(9,)"], "multiscale"),
+    # The demo's config (experiments/synthetic_urban_to_forest.py without an argument).
     "multiscale_adapt_x6": ("multi-scale head and re-training 6 x longer (6 x 240 steps)",
                             ["--config.model.global_levels=(0,1)", "--config.adapt.epochs=6",
                              "--config.adapt.decay_epochs=(5,)", "--config.adapt.steps_per_epoch=240"], "multiscale"),
@@ -76,10 +79,11 @@ LEVERS = {
                               "--config.adapt.decay_epochs=(8,)", "--config.adapt.steps_per_epoch=240"], "multiscale"),
 }
 
+# Each lever is an override of the target's short config (SHORT in experiments/synthetic_urban_to_forest.py).
 TARGETS = {
-    "kitti_bev:05": ("experiments/synthetic_urban_to_kitti_bev.py:05", ["--config.source.generate.revisit_changes=v1"]),
-    "kitti_bev:02": ("experiments/synthetic_urban_to_kitti_bev.py:02", ["--config.source.generate.revisit_changes=v1"]),
-    "forest": ("experiments/synthetic_urban_to_forest.py", []),
+    "kitti_bev:05": ("experiments/synthetic_urban_to_kitti_bev.py:05,short", ["--config.source.generate.revisit_changes=v1"]),
+    "kitti_bev:02": ("experiments/synthetic_urban_to_kitti_bev.py:02,short", ["--config.source.generate.revisit_changes=v1"]),
+    "forest": ("experiments/synthetic_urban_to_forest.py:short", []),
     "smoke": ("experiments/synthetic_urban_to_forest.py:smoke", []),
 }
 

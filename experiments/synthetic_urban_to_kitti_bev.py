@@ -5,12 +5,14 @@ The source, model and every training setting are the embedded default's
 BEVPlace's published occupancy images (dataset kind ``kitti_bev``: ROOT/imgs/%06d.png and
 ROOT/pose.txt, lifted to 2.5D clouds by ``io.read_bev_png``), evaluated with the intra-sequence
 protocol (3 m, 30 s). Argument: the sequence, ``05`` (default) or ``02``, optionally followed by
-``,quality`` for the longer quality config (synthetic_urban_to_forest.QUALITY); ``smoke`` is the
-default's minutes-long smoke run against every 10th image of 05 (used by the test suite).
+``,quality`` for the longer quality config (synthetic_urban_to_forest.QUALITY) or ``,short`` for
+the short one (synthetic_urban_to_forest.SHORT); ``smoke`` is the default's minutes-long smoke
+run against every 10th image of 05 (used by the test suite).
 
   python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:05 --workdir=workdir/kitti_bev_05
   python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:02 --workdir=workdir/kitti_bev_02
   python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:05,quality --workdir=workdir/kitti_bev_05_q
+  python -m experiments.run --config=experiments/synthetic_urban_to_kitti_bev.py:02,short --workdir=workdir/kitti_bev_02_s
 
 The images are looked for at ../shared/data/real/kitti_bev/<seq> from the repository root (or
 $GEOADAPT_REAL_DATA/kitti_bev/<seq>); elsewhere pass --config.target.root=/path/to/KITTI/05.
@@ -25,22 +27,25 @@ from experiments import synthetic_urban_to_forest
 from experiments.common import dataset
 
 SEQUENCES = ("05", "02")
+# The modifiers an argument may add after the sequence: each lays its fields over the config.
+VARIANTS = {"quality": synthetic_urban_to_forest.quality, "short": synthetic_urban_to_forest.short}
 
 
 def get_config(arg: str | None = None):
     parts = [p for p in (arg or "").split(",") if p]
-    want_quality = "quality" in parts
-    rest = [p for p in parts if p != "quality"]
-    if len(rest) > 1 or (rest and rest[0] not in ("smoke",) + SEQUENCES) or (want_quality and "smoke" in rest):
+    variants = [p for p in parts if p in VARIANTS]
+    rest = [p for p in parts if p not in VARIANTS]
+    if (len(rest) > 1 or (rest and rest[0] not in ("smoke",) + SEQUENCES) or len(variants) > 1
+            or (variants and "smoke" in rest)):
         raise ValueError(f"synthetic_urban_to_kitti_bev: argument must be one of {SEQUENCES} or 'smoke', optionally "
-                         f"with ',quality' after a sequence (e.g. '05,quality'); got {arg!r}")
+                         f"with one of {tuple(VARIANTS)} after a sequence (e.g. '05,quality'); got {arg!r}")
     arg = rest[0] if rest else None
     smoke = arg == "smoke"
     seq = "05" if smoke or arg is None else arg
     c = synthetic_urban_to_forest.get_config("smoke" if smoke else None)
     c.experiment = f"synthetic_urban_to_kitti_bev_{arg or seq}"
-    if want_quality:
-        synthetic_urban_to_forest.quality(c)
+    if variants:
+        VARIANTS[variants[0]](c)
     real = os.environ.get("GEOADAPT_REAL_DATA", "../shared/data/real")
     c.target = dataset("kitti_bev", f"{real}/kitti_bev/{seq}", f"KITTI {seq} (BEV images)",
                        **(dict(stride=10) if smoke else {}))

@@ -36,7 +36,7 @@ def test_quality_changes_only_its_fields(make):
     assert quality["experiment"] == demo["experiment"] + "_quality"
 
 
-@pytest.mark.parametrize("arg", ["smoke,quality", "05,02", "quality,07", "fast"])
+@pytest.mark.parametrize("arg", ["smoke,quality", "05,02", "quality,07", "fast", "05,quality,short", "smoke,short"])
 def test_bad_arguments_are_refused(arg):
     with pytest.raises(ValueError, match="must be one of"):
         kitti_bev.get_config(arg)
@@ -60,7 +60,8 @@ def test_documented_flag_reaches_the_quality_config(tmp_path):
             "flags.FLAGS(sys.argv)\n"
             "print(c.value.experiment, c.value.adapt.epochs, c.value.adapt.steps_per_epoch)\n")
     for arg, want in (("05,quality", "synthetic_urban_to_kitti_bev_05_quality 10 240"),
-                      ("05", "synthetic_urban_to_kitti_bev_05 3 80")):
+                      ("02,short", "synthetic_urban_to_kitti_bev_02_short 3 80"),
+                      ("05", "synthetic_urban_to_kitti_bev_05 6 240")):
         res = subprocess.run([sys.executable, "-c", code, f"--config=experiments/synthetic_urban_to_kitti_bev.py:{arg}"],
                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr[-2000:]
