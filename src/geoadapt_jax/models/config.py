@@ -149,5 +149,6 @@ class ModelConfig:
 
     @classmethod
     def demo(cls) -> "ModelConfig":
-        """The default cheap model (~1024 points a cloud) of the synthetic demo."""
+        """The library's default cheap model (~1024 points a cloud, one-level GeM head); the demo's
+        experiment config (experiments/synthetic_urban_to_forest.py) changes a few fields of it."""
         return cls()
