@@ -82,12 +82,48 @@ def test_support_fraction_rejects_a_query_sliding_along_a_featureless_road():
     slide = [_rec(j, 40, np.eye(4)) for j in range(130, 140)]
     recs = _true_run() + slide
     odo = _odometry()
-    weak = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.0), odo))
+    weak = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.0, min_support_span=None), odo))
     assert all(weak[(j, 40)].accepted for j in range(131, 139))  # the failure mode, with the fraction off
+    # The span check alone rejects it too: each query agrees with neighbours 0.1 s away only.
+    span = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.0), odo))
+    assert not any(span[(j, 40)].accepted for j in range(130, 140))
+    assert all(span[(j, j - 80)].accepted for j in range(110, 130))
     strict = _by_pair(decide(recs, 0.95, GuardConfig(min_support_fraction=0.5), odo))
     assert not any(strict[(j, 40)].accepted for j in range(130, 140))
     assert all("50% needed" in strict[(j, 40)].reason for j in range(130, 140))
     assert all(strict[(j, j - 80)].accepted for j in range(110, 130))
+
+
+def _consistent_pair(q0, c0, t0, dt=None):
+    """Queries q0, q0 + 1 matching scans c0, c0 + 1 with transforms that agree with each other
+    through the odometry (the loop residual is zero), starting from t0; with dt, the second
+    query's timestamp is dt after the first's (another scan rate)."""
+    t1 = np.linalg.inv(POSES[q0 + 1]) @ POSES[q0] @ t0 @ np.linalg.inv(POSES[c0]) @ POSES[c0 + 1]
+    a, b = _rec(q0, c0, t0), _rec(q0 + 1, c0 + 1, t1)
+    if dt is not None:
+        b = b._replace(query_timestamp=a.query_timestamp + dt)
+    return [a, b]
+
+
+def test_support_span_rejects_two_agreeing_queries_a_tenth_of_a_second_apart():
+    """Two consecutive 10 Hz queries that agree with each other on a place 80 m away (as on
+    KITTI 02's one false closure) support each other; their run spans 0.1 s. The span guard
+    rejects them; a true run of 20 queries (1.9 s) passes it, and so does the same pair at a
+    scan every 1.5 s (the simulated forest's rate)."""
+    pair = _consistent_pair(140, 10, FALSE_T)
+    odo = _odometry()
+    d = decide(pair, 0.95, GuardConfig(), odo)
+    assert [x.closure.support for x in d] == [1, 1]
+    assert not any(x.accepted for x in d)
+    assert all(x.failed == ("support",) and "span 0.10 s" in x.reason and "0.5 s needed" in x.reason for x in d)
+    # Control: without the span check the count and fraction checks accept the pair.
+    off = decide(pair, 0.95, GuardConfig(min_support_span=None), odo)
+    assert all(x.accepted for x in off)
+    assert all(x.accepted for x in decide(_true_run(), 0.95, GuardConfig(), odo))
+    slow = decide(_consistent_pair(140, 10, FALSE_T, dt=1.5), 0.95, GuardConfig(), odo)
+    assert all(x.accepted for x in slow)
+    with pytest.raises(ValueError, match="min_support_span"):
+        GuardConfig(min_support_span=7.0)
 
 
 def test_support_rejects_a_lone_query_and_needs_odometry_links():

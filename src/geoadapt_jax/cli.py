@@ -292,7 +292,7 @@ def _guards_from_args(args):
         return GuardConfig.off()
     base = GuardConfig()
     wanted = {name: getattr(args, name) for name in ("min_fitness", "max_rmse", "min_inliers", "min_spread", "min_support",
-                                                     "min_support_fraction", "support_window", "ratio")
+                                                     "min_support_fraction", "support_window", "min_support_span", "ratio")
               if getattr(args, name) is not _DEFAULT}
     if args.absolute:
         wanted["relative"] = False
@@ -311,7 +311,8 @@ def _guards_text(g, reference=None) -> str:
         on.append(f"ratio {g.ratio}")
     if g.consistency:
         on.append(f"support >= {g.min_support} and >= {g.min_support_fraction:.0%} of linked neighbours within "
-                  f"{g.support_window} s ({g.support_t} m + {g.support_t_per_m} m/m, {g.support_r_deg} deg)")
+                  f"{g.support_window} s ({g.support_t} m + {g.support_t_per_m} m/m, {g.support_r_deg} deg)"
+                  + (f", spanning >= {g.min_support_span} s" if g.min_support_span is not None else ""))
     return ", ".join(on) if on else "none (beta alone)"
 
 
@@ -528,6 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--absolute", action="store_true",
                    help="read --min-fitness / --max-rmse as absolute numbers, not relative to the index's odometry")
     g.add_argument("--support-window", type=float, default=_DEFAULT, help="seconds, what a neighbouring query is")
+    g.add_argument("--min-support-span", type=_opt_float, default=_DEFAULT,
+                   help="seconds the query and its agreeing neighbours' queries must span (off: no span check)")
     g.add_argument("--ratio", type=_opt_float, default=_DEFAULT, help="second-candidate ratio on ICP fitness (default off)")
     x.add_argument("--verbose", action="store_true", help="print every rejected closure with its reason")
     x.add_argument("--poses", default=None,

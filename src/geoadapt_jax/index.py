@@ -25,8 +25,10 @@ None):
   * support: at least min_support closures of other queries within support_window seconds,
     to candidates within 2 x support_window seconds of this one, agree with its transform
     through the index's odometry (a true revisit is a run of consecutive closures with
-    consistent transforms; an isolated match is not trusted). A closure can be confirmed by
-    a later query, so `loop_closures()` may grow for scans already past;
+    consistent transforms; an isolated match is not trusted), at least min_support_fraction
+    of the neighbours linked by odometry, and spanning with the query at least
+    min_support_span seconds. A closure can be confirmed by a later query, so
+    `loop_closures()` may grow for scans already past;
   * optionally (``ratio``) no candidate of another place (more than time_window seconds from
     this candidate) aligns nearly as well: its fitness must stay below ratio x this one's.
 
@@ -122,6 +124,10 @@ class GuardConfig:
       road matches neighbours whose candidates do not move with it).
     support_window: seconds; supporting queries lie within this time of the query, their
       candidates within twice this time of the candidate.
+    min_support_span: seconds, or None (off): the query and its agreeing neighbours' queries
+      must span at least this time. A true revisit is a run of consecutive closures, and a run
+      is measured in time whatever the scan rate, where a count of agreeing neighbours means
+      something else at 10 Hz (KITTI) than at a scan every 1.5 s (the simulated forest).
     support_t: metres, translation residual allowed around the loop query -> candidate ->
       neighbour candidate -> neighbour query, plus support_t_per_m per metre of odometry on it.
     support_r_deg: degrees, rotation residual allowed around that loop.
@@ -144,6 +150,7 @@ class GuardConfig:
     min_support: int | None = 1
     min_support_fraction: float = 0.3
     support_window: float = 3.0
+    min_support_span: float | None = 0.5
     support_t: float = 1.0
     support_t_per_m: float = 0.03
     support_r_deg: float = 3.0
@@ -167,6 +174,9 @@ class GuardConfig:
             bad.append(f"min_support {self.min_support} (expected >= 0)")
         if self.ratio is not None and not 0.0 < self.ratio <= 1.0:
             bad.append(f"ratio {self.ratio} (expected within (0, 1])")
+        if self.min_support_span is not None and not 0.0 <= self.min_support_span <= 2.0 * self.support_window:
+            bad.append(f"min_support_span {self.min_support_span} (expected within [0, 2 x support_window "
+                       f"= {2.0 * self.support_window}] s)")
         for name in ("support_window", "support_t", "support_r_deg", "odom_max_gap", "odom_coarse_dist"):
             if not getattr(self, name) > 0:
                 bad.append(f"{name} {getattr(self, name)} (expected > 0)")
@@ -455,6 +465,11 @@ def _support(recs: Sequence[LoopClosure], keep: np.ndarray, odometry: Odometry, 
         tol_t = guards.support_t + guards.support_t_per_m * (np.abs(path[q[b]] - path[q[a]]) + np.abs(path[c[b]] - path[c[a]]))
         agree = (err_t <= tol_t) & (err_r <= guards.support_r_deg)
         support_k = np.bincount(a[agree], minlength=idx.size)
+        # Time spanned by each record's query and its agreeing neighbours' queries.
+        t_lo, t_hi = tq.copy(), tq.copy()
+        np.minimum.at(t_lo, a[agree], tq[b[agree]])
+        np.maximum.at(t_hi, a[agree], tq[b[agree]])
+        span = t_hi - t_lo
         # The closest neighbour of each record (smallest normalised residual), for the reason text.
         score = err_t / tol_t + err_r / guards.support_r_deg
         o = np.lexsort((score, a))
@@ -462,10 +477,15 @@ def _support(recs: Sequence[LoopClosure], keep: np.ndarray, odometry: Odometry, 
         best[a[first]] = np.stack([err_t[first], err_r[first]], axis=1)
     else:
         support_k = np.zeros(idx.size, np.int64)
+        span = np.zeros(idx.size)
+    min_span = guards.min_support_span
     for k, i in enumerate(idx):
         support[i], linked_out[i] = support_k[k], linked[k]
         enough = support_k[k] >= guards.min_support and support_k[k] >= guards.min_support_fraction * linked[k]
-        if not enough:
+        if enough and min_span is not None and span[k] < min_span:
+            detail[i] = (f"{support_k[k]} agreeing neighbour closure(s) span {span[k]:.2f} s with the query, "
+                         f"at least {min_span} s needed")
+        elif not enough:
             if near[k] == 0:
                 detail[i] = f"no neighbour closure within {guards.support_window} s"
             elif linked[k] == 0:
