@@ -85,6 +85,34 @@ def test_adapt_without_poses_then_index(scene, bundle_dir, tmp_path, capsys):
     assert "top-4 by L2 excluding scans within 30.0 s" in out and (tmp_path / "idx" / "index.json").is_file()
 
 
+def test_adapt_to_the_targets_preprocessing(scene, bundle_dir, tmp_path, capsys):
+    """`geoadapt adapt --voxel-size V --max-range R` adapts to the target's preprocessing and the
+    adapted bundle records it (the index then takes it, and refuses the source's); the number of
+    points, the model's input size, cannot change; a bad range is refused."""
+    from geoadapt_jax.checkpoints import load_bundle
+
+    src = load_bundle(bundle_dir).preprocess_cfg
+    voxel, max_range = src.voxel_size * 0.8, src.max_range * 0.5
+    work = tmp_path / "w"
+    argv = ["adapt", "--checkpoint", str(bundle_dir), "--data", str(scene["dir"]), "--workdir", str(work), "--epochs", "1",
+            "--steps-per-epoch", "1", "--tuples-per-batch", "1", "--k", "4", "--alpha-pos", "0.5", "--alpha-neg", "0.49",
+            "--pair-chunk", "8", "--decay-epochs", "--voxel-size", str(voxel), "--max-range", str(max_range)]
+    assert cli.main(argv) == 0
+    assert "target preprocessing: voxel" in capsys.readouterr().out
+    got = load_bundle(work / "bundle").preprocess_cfg
+    assert (got.voxel_size, got.max_range, got.min_range, got.num_points) == (voxel, max_range, src.min_range,
+                                                                               src.num_points)
+    assert load_bundle(bundle_dir).preprocess_cfg.voxel_size == src.voxel_size  # control: the source bundle unchanged
+    # The index checks against the adapted bundle's values.
+    assert cli.main(["index", "--checkpoint", str(work / "bundle"), "--data", str(scene["dir"]), "--out",
+                     str(tmp_path / "e.g2o"), "--voxel-size", str(src.voxel_size)]) == 2
+    assert f"voxel_size: bundle {voxel}" in capsys.readouterr().err
+    assert cli.main(argv[:-4] + ["--workdir", str(tmp_path / "w2"), "--num-points", str(src.num_points * 2)]) == 2
+    assert "num_points" in capsys.readouterr().err
+    assert cli.main(argv[:-4] + ["--workdir", str(tmp_path / "w3"), "--min-range", "5", "--max-range", "2"]) == 2
+    assert "min range < max range" in capsys.readouterr().err
+
+
 def test_bad_folder_message(tmp_path, capsys):
     assert cli.main(["describe", str(tmp_path / "nope")]) == 2
     assert "nope" in capsys.readouterr().err

@@ -123,12 +123,14 @@ def _add_data_args(p, poses: bool = True):
         p.add_argument("--poses", default=None, help="pose file: KITTI rows (3x4 T_world_sensor) or CSV t,x,y,z,qx,qy,qz,qw")
 
 
-def _add_model_args(p):
+def _add_model_args(p, retarget: bool = False):
     p.add_argument("--checkpoint", required=True, help="bundle folder (or a training workdir)")
     p.add_argument("--batch-size", type=int, default=8)
     for name, typ in (("voxel-size", float), ("num-points", int), ("min-range", float), ("max-range", float)):
+        settable = retarget and name != "num-points"
         p.add_argument(f"--{name}", type=typ, default=None,
-                       help="must equal the bundle's value (checked before any work); default: the bundle's")
+                       help=("the target's value, written into the adapted bundle" if settable else
+                             "must equal the bundle's value (checked before any work)") + "; default: the bundle's")
 
 
 # ----------------------------------------------------------------------------- describe
@@ -239,11 +241,39 @@ def adapt_config(bundle, args):
                                 augment=stage.augment, pseudo=pseudo, adapt=stage.adapt)
 
 
+def _retargeted_bundle(args):
+    """The bundle for `geoadapt adapt`, or None after a message (bad values): its voxel size and
+    ranges may be set to the target's (the adapted bundle then records them, as the pipeline
+    adapts a source model to a target's preprocessing); the number of points, the model's input
+    size, must equal the bundle's."""
+    from geoadapt_jax.checkpoints import bundle_summary, check_preprocessing, load_bundle
+
+    b = load_bundle(args.checkpoint)
+    _say(f"model: {bundle_summary(b)}")
+    if args.num_points is not None:
+        check_preprocessing(b, dataclasses.replace(b.preprocess_cfg, num_points=int(args.num_points)))
+    target = {k: float(getattr(args, k)) for k in ("voxel_size", "min_range", "max_range") if getattr(args, k) is not None}
+    if target:
+        try:
+            new = dataclasses.replace(b.preprocess_cfg, **target)
+        except ValueError as exc:  # PreprocessConfig's own checks
+            print(f"geoadapt adapt: the target preprocessing needs voxel size > 0 and 0 <= min range < max range "
+                  f"({exc})", file=sys.stderr, flush=True)
+            return None
+        if new != b.preprocess_cfg:
+            _say(f"target preprocessing: voxel {new.voxel_size} m, range {new.min_range}-{new.max_range} m (the bundle's: "
+                 f"voxel {b.preprocess_cfg.voxel_size} m, range {b.preprocess_cfg.min_range}-{b.preprocess_cfg.max_range} m)")
+        b = b._replace(preprocess_cfg=new)
+    return b
+
+
 def cmd_adapt(args) -> int:
     from geoadapt_jax import pipeline
     from geoadapt_jax.data import load_folder
 
-    b = _bundle(args)
+    b = _retargeted_bundle(args)
+    if b is None:
+        return 2
     if b.gcc_params is None:
         _say(f"{args.checkpoint}: the bundle has no GCC; adaptation needs the classifier trained on a labelled source")
         return 2
@@ -481,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(fn=cmd_evaluate)
 
     a = sub.add_parser("adapt", help="pseudo-label an unlabelled folder and re-train (poses never read)")
-    _add_model_args(a)
+    _add_model_args(a, retarget=True)
     _add_data_args(a, poses=False)
     a.add_argument("--workdir", required=True)
     a.add_argument("--epochs", type=int, default=40)
