@@ -113,6 +113,15 @@ def test_adapt_to_the_targets_preprocessing(scene, bundle_dir, tmp_path, capsys)
     assert "min range < max range" in capsys.readouterr().err
 
 
+def test_index_support_span_flag_reaches_the_guards():
+    base = ["index", "--checkpoint", "b", "--data", "d", "--out", "o.g2o"]
+    guards = lambda extra: cli._guards_from_args(cli.build_parser().parse_args(base + extra))  # noqa: E731
+    assert guards([]).min_support_span == 0.5
+    assert guards(["--min-support-span", "1.2"]).min_support_span == 1.2
+    assert guards(["--min-support-span", "off"]).min_support_span is None
+    assert "spanning >= 1.2 s" in cli._guards_text(guards(["--min-support-span", "1.2"]))
+
+
 def test_bad_folder_message(tmp_path, capsys):
     assert cli.main(["describe", str(tmp_path / "nope")]) == 2
     assert "nope" in capsys.readouterr().err

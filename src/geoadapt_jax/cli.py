@@ -104,12 +104,13 @@ def _load_data(args, with_poses: bool):
                        suffix=getattr(args, "suffix", None))
 
 
-def _bundle(args):
+def _bundle(args, fields=("voxel_size", "num_points", "min_range", "max_range")):
+    """The --checkpoint bundle; the preprocessing `fields` given on the command line must equal its."""
     from geoadapt_jax.checkpoints import bundle_summary, check_preprocessing, load_bundle
 
     b = load_bundle(args.checkpoint)
     _say(f"model: {bundle_summary(b)}")
-    wanted = {k: getattr(args, k) for k in ("voxel_size", "num_points", "min_range", "max_range") if getattr(args, k, None) is not None}
+    wanted = {k: getattr(args, k) for k in fields if getattr(args, k, None) is not None}
     if wanted:
         check_preprocessing(b, dataclasses.replace(b.preprocess_cfg, **wanted))
     return b
@@ -245,26 +246,21 @@ def _retargeted_bundle(args):
     """The bundle for `geoadapt adapt`, or None after a message (bad values): its voxel size and
     ranges may be set to the target's (the adapted bundle then records them, as the pipeline
     adapts a source model to a target's preprocessing); the number of points, the model's input
-    size, must equal the bundle's."""
-    from geoadapt_jax.checkpoints import bundle_summary, check_preprocessing, load_bundle
-
-    b = load_bundle(args.checkpoint)
-    _say(f"model: {bundle_summary(b)}")
-    if args.num_points is not None:
-        check_preprocessing(b, dataclasses.replace(b.preprocess_cfg, num_points=int(args.num_points)))
+    size, must equal the bundle's (`_bundle` checks it)."""
+    b = _bundle(args, fields=("num_points",))
     target = {k: float(getattr(args, k)) for k in ("voxel_size", "min_range", "max_range") if getattr(args, k) is not None}
-    if target:
-        try:
-            new = dataclasses.replace(b.preprocess_cfg, **target)
-        except ValueError as exc:  # PreprocessConfig's own checks
-            print(f"geoadapt adapt: the target preprocessing needs voxel size > 0 and 0 <= min range < max range "
-                  f"({exc})", file=sys.stderr, flush=True)
-            return None
-        if new != b.preprocess_cfg:
-            _say(f"target preprocessing: voxel {new.voxel_size} m, range {new.min_range}-{new.max_range} m (the bundle's: "
-                 f"voxel {b.preprocess_cfg.voxel_size} m, range {b.preprocess_cfg.min_range}-{b.preprocess_cfg.max_range} m)")
-        b = b._replace(preprocess_cfg=new)
-    return b
+    if not target:
+        return b
+    try:
+        new = dataclasses.replace(b.preprocess_cfg, **target)
+    except ValueError as exc:  # PreprocessConfig's own checks
+        print(f"geoadapt adapt: the target preprocessing needs voxel size > 0 and 0 <= min range < max range "
+              f"({exc})", file=sys.stderr, flush=True)
+        return None
+    if new != b.preprocess_cfg:
+        _say(f"target preprocessing: voxel {new.voxel_size} m, range {new.min_range}-{new.max_range} m (the bundle's: "
+             f"voxel {b.preprocess_cfg.voxel_size} m, range {b.preprocess_cfg.min_range}-{b.preprocess_cfg.max_range} m)")
+    return b._replace(preprocess_cfg=new)
 
 
 def cmd_adapt(args) -> int:
