@@ -63,7 +63,8 @@ def runs(two_runs, tmp_path_factory):
     try:
         base = ["index", "--checkpoint", str(two_runs["work"]), "--data", str(two_runs["dir"]), "--icp", "--verbose"] + LOOSE
         for name, extra in (("plain", []), ("scored", ["--poses", str(two_runs["poses"]), "--pr-curve", str(out / "pr.png"),
-                                                        "--eval-json", str(out / "eval.json")])):
+                                                        "--eval-json", str(out / "eval.json"),
+                                                        "--refine-reference"])):
             events.append(("run", name))
             import contextlib
             import io
@@ -161,3 +162,40 @@ def test_pr_curve_and_verbose_reasons(runs):
     lines = [ln for ln in said.splitlines() if ln.startswith("rejected closure ")]
     assert lines and all(": " in ln and ("inliers" in ln or "spread" in ln or "fitness" in ln) for ln in lines)
     assert "rejections by guard" in said
+
+
+def test_refined_reference_on_exact_poses(runs, two_runs):
+    """The simulated forest's poses are exact: the reference refined from its clouds must stay on
+    them, and the printed and written numbers must be the estimate's errors against it."""
+    from geoadapt_jax.closure_eval import planar_errors
+
+    rep = json.loads((runs["out"] / "eval.json").read_text())
+    ref = rep["refined_reference"]
+    s = rep["scores"]
+    assert ref["all"]["closures"] == s["true"] > 0
+    assert ref["reference_moved_median"] < 0.1  # centimetres from exact poses, where KITTI 02's move by 0.78 m
+    assert ref["fitness_median"] >= ref["fitness_ground_truth_median"] - 1e-9
+    times, poses = _read_csv_poses(two_runs["poses"])
+    poses = poses[np.argsort(times)]
+    by_pair = {(c.query_id, c.candidate_id): c for c in LoopClosureIndex.load(runs["out"] / "scored").loop_closures()}
+    est = np.stack([by_pair[tuple(pq)].T_query_candidate for pq in ref["pairs"]])
+    te, re = planar_errors(est, np.array(ref["T"]))
+    np.testing.assert_allclose(ref["t_err"], te, atol=1e-9)
+    ok = (te <= 0.3) & (re <= 2.0)
+    assert ref["all"]["accurate"] == int(ok.sum())
+    det = np.array(ref["determined_mask"], bool)
+    assert ref["determined"]["accurate"] + ref["undetermined"]["accurate"] == int(ok.sum())
+    assert ref["determined"]["closures"] == int(det.sum())
+    said = runs["said"]["scored"]
+    assert f"against the refined reference (horizontal part): {100 * ok.mean():.1f}% within 0.3 m" in said
+    assert "never seeing the estimate" in said
+
+
+def test_refine_reference_needs_poses(two_runs, capsys):
+    base = ["index", "--checkpoint", str(two_runs["work"]), "--data", str(two_runs["dir"]), "--out",
+            str(two_runs["root"] / "x.g2o")]
+    assert cli.main(base + ["--refine-reference"]) == 2
+    assert "--refine-reference refines ground truth: pass --poses" in capsys.readouterr().out
+    assert cli.main(base + ["--poses", str(two_runs["poses"]), "--refine-reference", "--reference-window", "-1"]) == 2
+    assert "--reference-window must be a number of seconds >= 0, saw -1.0" in capsys.readouterr().out
+    assert not (two_runs["root"] / "x.g2o").exists()  # refused before any work

@@ -357,6 +357,12 @@ def cmd_index(args) -> int:
     if args.pr_curve and not args.poses:
         _say("--pr-curve needs ground truth to score the curve: pass --poses FILE")
         return 2
+    if args.refine_reference and not args.poses:
+        _say("--refine-reference refines ground truth: pass --poses FILE")
+        return 2
+    if not (np.isfinite(args.reference_window) and args.reference_window >= 0):
+        _say(f"--reference-window must be a number of seconds >= 0, saw {args.reference_window}")
+        return 2
     guards = _guards_from_args(args)
     idx = LoopClosureIndex(b, time_window=args.time_window, top_k=args.top_k, beta_threshold=args.beta_threshold,
                            features=args.features, registration=RegistrationConfig(), icp=args.icp, guards=guards,
@@ -433,6 +439,7 @@ def _score_index(args, idx, view, closures, decisions) -> None:
              f"with the ground truth's (median fitness {check['fitness_estimate_median']:.3f} vs "
              f"{check['fitness_ground_truth_median']:.3f}) [protocol: x, y, yaw of both transforms, clouds flattened, "
              f"inliers within 0.3 m]")
+    refined = _score_refined(args, closures, dist_c, poses, ts, ds) if args.refine_reference else None
     # What each guard did: the candidates it rejected, by ground-truth distance.
     per_guard = {}
     dist, _, _ = closure_errors([d.closure for d in decisions], poses, horizontal=hz)
@@ -448,7 +455,8 @@ def _score_index(args, idx, view, closures, decisions) -> None:
                                revisits=rev, horizontal=hz)
     _say(f"beta alone (no guards): {beta_only['closures']} closures, {beta_only['false']} beyond 20 m, recall "
          f"{100 * beta_only['recall']:.1f}%")
-    report = {"scores": s, "beta_only": beta_only, "per_guard": per_guard, "scans": len(view), "ground_truth_check": check}
+    report = {"scores": s, "beta_only": beta_only, "per_guard": per_guard, "scans": len(view), "ground_truth_check": check,
+              "refined_reference": refined}
     if args.pr_curve:
         lo = idx.measure_floor
         grid = np.unique(np.concatenate([np.linspace(lo, 1.0, 11)[:-1], [idx.beta_threshold, 0.97, 0.99, 0.995, 0.999]]))
@@ -465,6 +473,54 @@ def _score_index(args, idx, view, closures, decisions) -> None:
         _say(f"wrote precision-recall curve {args.pr_curve} ({grid.size} thresholds from {lo:.2f}; beta + guards and beta alone)")
     if args.eval_json:
         atomic.write_json(args.eval_json, report, indent=1)
+
+
+def _score_refined(args, closures, dist, poses, ts, ds) -> dict:
+    """The true closures' horizontal errors against the refined reference (closure_eval.refine_reference)."""
+    from tqdm.auto import tqdm
+
+    from geoadapt_jax.closure_eval import planar_errors, refine_reference
+
+    true = [c for c, d in zip(closures, dist) if d <= args.radius]
+    bar = tqdm(total=len(true), desc="reference", unit="pair")
+    ref = refine_reference([(c.query_id, c.candidate_id) for c in true], poses, ts, lambda i: ds.load(i)[:, :3],
+                           window=args.reference_window, progress=lambda n, _: bar.update(n - bar.n))
+    bar.close()
+    est = np.stack([np.asarray(c.T_query_candidate, np.float64) for c in true]) if true else np.zeros((0, 4, 4))
+    te, re = planar_errors(est, ref["T"])
+    moved, _ = planar_errors(ref["T"], ref["T_ground_truth"])
+    ok = (te <= 0.3) & (re <= 2.0)
+    det = ref["determined"]
+
+    def stats(m):
+        n = int(m.sum())
+        pct = (lambda x, q: float(np.percentile(x[m], q)) if n else float("nan"))
+        return {"closures": n, "accurate": int(ok[m].sum()), "frac_accurate": float(ok[m].mean()) if n else float("nan"),
+                "t_err_median": pct(te, 50), "t_err_p90": pct(te, 90), "r_err_median": pct(re, 50), "r_err_p90": pct(re, 90)}
+
+    allm = np.ones(len(true), bool)
+    out = {"all": stats(allm), "determined": stats(det), "undetermined": stats(~det),
+           "reference_moved_median": float(np.median(moved)) if len(true) else float("nan"),
+           "reference_moved_p90": float(np.percentile(moved, 90)) if len(true) else float("nan"),
+           "fitness_median": float(np.median(ref["fitness"])) if len(true) else float("nan"),
+           "fitness_ground_truth_median": float(np.median(ref["fitness_ground_truth"])) if len(true) else float("nan"),
+           "window": args.reference_window,
+           "pairs": [[int(c.query_id), int(c.candidate_id)] for c in true], "determined_mask": det.tolist(),
+           "T": ref["T"].tolist(),
+           "t_err": te.tolist(), "r_err": re.tolist()}
+    a, d, u = out["all"], out["determined"], out["undetermined"]
+    _say(f"true closures against the refined reference (horizontal part): {100 * a['frac_accurate']:.1f}% within 0.3 m and "
+         f"2 deg ({a['accurate']} of {a['closures']}), translation error median {a['t_err_median']:.3f} m, p90 "
+         f"{a['t_err_p90']:.3f} m, yaw error median {a['r_err_median']:.2f} deg; "
+         + (f"where the clouds determine the reference {100 * d['frac_accurate']:.1f}% ({d['accurate']} of {d['closures']}), "
+            f"where they do not (a shift of more than 1 m fits as well) {100 * u['frac_accurate']:.1f}% ({u['accurate']} of "
+            f"{u['closures']})" if u["closures"] else f"the clouds determine every reference")
+         + f" [protocol: submaps of the "
+         f"scans within {args.reference_window} s placed with the poses' local motion, search within 2.5 m / 3 deg of the "
+         f"poses' transform then ICP, never seeing the estimate; the reference moved the poses' transform by a median "
+         f"{out['reference_moved_median']:.3f} m (p90 {out['reference_moved_p90']:.3f} m) and raised the submaps' "
+         f"fitness from {out['fitness_ground_truth_median']:.3f} to {out['fitness_median']:.3f}]")
+    return out
 
 
 # ----------------------------------------------------------------------------- parser
@@ -566,6 +622,12 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--horizontal", action="store_true",
                    help="with --poses: distances between scans in x, y only (2.5D clouds such as BEV images, or a "
                         "ground truth whose height drifts between visits)")
+    x.add_argument("--refine-reference", action="store_true",
+                   help="with --poses: also score the true closures' horizontal transforms against a reference re-measured "
+                        "from the clouds (submaps placed with the poses' local motion, aligned by a search around the "
+                        "poses' transform that never sees the estimate); for ground truth that disagrees between passes")
+    x.add_argument("--reference-window", type=float, default=1.0,
+                   help="seconds: a reference submap holds the scans this close in time to the closure's scan")
     x.add_argument("--pr-curve", default=None, help="PNG: precision-recall over the beta threshold (needs --poses)")
     x.add_argument("--eval-json", default=None, help="also write the --poses numbers (and curve) to this JSON file")
     x.set_defaults(fn=cmd_index)

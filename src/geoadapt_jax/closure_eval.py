@@ -18,7 +18,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["closure_errors", "ground_truth_check", "plot_pr_curves", "pr_curve", "revisit_queries", "score_closures"]
+__all__ = ["closure_errors", "ground_truth_check", "planar_errors", "plot_pr_curves", "pr_curve", "refine_reference",
+           "revisit_queries", "score_closures", "structure_xy"]
 
 
 def revisit_queries(positions, timestamps, radius: float = 3.0, time_window: float = 30.0) -> np.ndarray:
@@ -236,3 +237,235 @@ def plot_pr_curves(curves: dict[str, list[dict]], path, title: str = "", mark: f
     plt.close(fig)
     atomic.write_bytes(path, buf.getvalue())
     return str(path)
+
+
+# ----------------------------------------------------------------------------- refined reference
+#
+# Ground truth from GNSS/INS (KITTI's) is good to decimetres along a drive but can disagree with
+# itself by a metre between two passes of the same place, more than the 0.3 m a closure's
+# transform is scored against. The refined reference re-measures the relative transform of a
+# true closure from the clouds themselves, independently of the closure's estimate:
+#   1. a submap around each of the two scans: its neighbours within `window` seconds, placed with
+#      the ground truth's local motion (good to centimetres over a second);
+#   2. a correlative search around the ground truth's transform: every shift within `search` m
+#      and heading within `search_deg`, scored by the fraction of one submap's structure cells
+#      that land on the other's (FFT cross-correlation of occupancy grids);
+#   3. point-to-point ICP in x, y, heading from the best of the search.
+# The search never sees the closure's estimate, so the estimate cannot pull its own reference.
+# A reference is `determined` when the search's best is distinct: no shift more than `distinct` m
+# away (at any heading) scores within `ambiguity` of it (a corridor that slides along itself is not).
+
+
+def structure_xy(points, cell: float = 0.2, min_extent: float = 0.3) -> np.ndarray:
+    """The horizontal positions of a cloud's vertical structure: [M, 2] float64 metres.
+
+    A ``cell`` x ``cell`` column holds structure when its points span at least ``min_extent``
+    metres in height (walls, trunks, poles; a BEV image's stacked columns); flat ground does not.
+    Each such column gives the mean x, y of its points.
+
+    Args:
+      points: [N, >=3] metres.
+    """
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] < 3:
+        raise ValueError(f"structure_xy: expected points [N, >=3], saw shape {p.shape}")
+    p = p[np.all(np.isfinite(p[:, :3]), axis=1)]
+    if p.shape[0] == 0:
+        return np.zeros((0, 2))
+    key = np.floor(p[:, :2] / cell).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    m = int(inv.max()) + 1
+    zmax = np.full(m, -np.inf)
+    zmin = np.full(m, np.inf)
+    np.maximum.at(zmax, inv, p[:, 2])
+    np.minimum.at(zmin, inv, p[:, 2])
+    cnt = np.bincount(inv, minlength=m)
+    xy = np.stack([np.bincount(inv, p[:, 0], m), np.bincount(inv, p[:, 1], m)], axis=1) / cnt[:, None]
+    return xy[zmax - zmin >= min_extent - 1e-9]
+
+
+def _se2(x, y, yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def _se2_of(t4):
+    t4 = np.asarray(t4, np.float64)
+    return _se2(t4[0, 3], t4[1, 3], np.arctan2(t4[1, 0], t4[0, 0]))
+
+
+def _move(t3, xy):
+    return xy @ t3[:2, :2].T + t3[:2, 2]
+
+
+def _thin(xy, cell):
+    if xy.shape[0] == 0:
+        return xy
+    _, u = np.unique(np.floor(xy / cell).astype(np.int64), axis=0, return_index=True)
+    return xy[np.sort(u)]
+
+
+def _submap(i, poses, timestamps, structure, window):
+    """Structure of scan i and its neighbours within `window` s, in scan i's frame: [M, 2]."""
+    near = np.flatnonzero(np.abs(timestamps - timestamps[i]) <= window)
+    parts = [_move(_se2_of(np.linalg.solve(poses[i], poses[j])), structure(int(j))) for j in near]
+    return _thin(np.concatenate(parts), 0.05)
+
+
+def _correlate(a, b, t0, search, search_deg, res, yaw_step_deg):
+    """Correlative search: the SE(2) pose near t0 that lands most of b's cells on a's.
+
+    Returns (t3 best, score best, score of the best pose farther than the peak's neighbourhood,
+    as (distance m, yaw deg, score) rows for the ambiguity test).
+    """
+    yaws = np.deg2rad(np.arange(-search_deg, search_deg + 1e-9, yaw_step_deg))
+    pad = int(np.ceil(search / res)) + 1
+    lo = a.min(0) - (pad + 1) * res
+    shape = tuple((np.ceil((a.max(0) - lo) / res).astype(int) + pad + 2).tolist())
+    occ = np.zeros(shape)
+    ia = np.floor((a - lo) / res).astype(int)
+    occ[ia[:, 0], ia[:, 1]] = 1.0
+    # One cell of tolerance: a point lands on structure within about a cell.
+    from scipy.ndimage import maximum_filter
+
+    occ = maximum_filter(occ, size=3)
+    fa = np.fft.rfft2(occ)
+    rows = []
+    for dyaw in yaws:
+        t = t0 @ _se2(0.0, 0.0, dyaw)
+        bb = _move(t, b)
+        ib = np.floor((bb - lo) / res).astype(int)
+        ok = np.all((ib >= 0) & (ib < np.array(shape)), axis=1)
+        grid = np.zeros(shape)
+        np.add.at(grid, (ib[ok, 0], ib[ok, 1]), 1.0)
+        # corr[s] = sum_x occ[x + s] grid[x], shifts s wrapped; keep |s| <= pad cells.
+        corr = np.fft.irfft2(fa * np.conj(np.fft.rfft2(grid)), s=shape) / max(b.shape[0], 1)
+        sx = np.r_[np.arange(0, pad + 1), np.arange(-pad, 0)]
+        sub = corr[np.ix_(sx % shape[0], sx % shape[1])]
+        gx, gy = np.meshgrid(sx * res, sx * res, indexing="ij")
+        inside = np.hypot(gx, gy) <= search
+        rows.append((dyaw, gx[inside], gy[inside], sub[inside]))
+    best = max(rows, key=lambda r: r[3].max())
+    k = int(np.argmax(best[3]))
+    dyaw, dx, dy = best[0], best[1][k], best[2][k]
+    t_best = _se2(dx, dy, 0.0) @ t0 @ _se2(0.0, 0.0, dyaw)
+    return t_best, float(best[3][k]), rows, (dx, dy, dyaw)
+
+
+def _icp_se2(a, b, t, dists=(0.6, 0.4, 0.3, 0.2), iters=20):
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(a)
+    for md in dists:
+        for _ in range(iters):
+            bb = _move(t, b)
+            d, j = tree.query(bb, distance_upper_bound=md)
+            h = np.isfinite(d)
+            if h.sum() < 10:
+                return t
+            x, y = bb[h], a[j[h]]
+            mx, my = x.mean(0), y.mean(0)
+            u, _, vt = np.linalg.svd((x - mx).T @ (y - my))
+            r = vt.T @ u.T
+            if np.linalg.det(r) < 0:
+                vt[1] *= -1
+                r = vt.T @ u.T
+            step = np.eye(3)
+            step[:2, :2] = r
+            step[:2, 2] = my - r @ mx
+            t = step @ t
+            if np.linalg.norm(step[:2, 2]) < 1e-5 and abs(np.arctan2(r[1, 0], r[0, 0])) < 1e-6:
+                break
+    return t
+
+
+def _fitness(a, b, t, max_dist):
+    from scipy.spatial import cKDTree
+
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return 0.0
+    d, _ = cKDTree(a).query(_move(t, b), distance_upper_bound=max_dist)
+    return float(np.isfinite(d).mean())
+
+
+def refine_reference(pairs, poses, timestamps, points: Callable[[int], np.ndarray], *, window: float = 1.0,
+                     search: float = 2.5, search_deg: float = 3.0, res: float = 0.2, yaw_step_deg: float = 0.5,
+                     distinct: float = 1.0, ambiguity: float = 0.97, max_dist: float = 0.2,
+                     cell: float = 0.2, min_extent: float = 0.3, progress: Callable | None = None) -> dict:
+    """Re-measure the horizontal relative transforms of scan pairs from their clouds.
+
+    Args:
+      pairs: [C, 2] int (query, candidate) scan ids.
+      poses: [S, 4, 4] T_world_sensor (the ground truth to refine); timestamps: [S] seconds.
+      points: scan id -> [N, >=3] cloud (metres, the sensor's frame).
+      window: seconds; a submap holds the scans within it of the pair's scan.
+      search, search_deg: metres / degrees around the ground truth searched; res: metres, the
+        search's grid; yaw_step_deg: its heading step.
+      distinct, ambiguity: a reference is undetermined when a shift more than `distinct` m from
+        the best (at any heading searched) scores at least `ambiguity` x the best.
+      max_dist: metres, the inlier distance of the fitness reported.
+      cell, min_extent: `structure_xy`.
+      progress: optional callable(done, total).
+
+    Returns:
+      dict of arrays: T [C, 4, 4] planar transforms (x, y, heading; x_query = T x_candidate),
+      T_ground_truth [C, 4, 4] the ground truth's planar part, fitness [C] and
+      fitness_ground_truth [C] (the submaps' fraction of structure within max_dist under each),
+      determined [C] bool, runner_up [C] (the best score away from the peak / the peak's; 1 when
+      the search holds no shift that far, or a submap has fewer than 10 structure cells).
+    """
+    p = np.asarray(poses, np.float64)
+    ts = np.asarray(timestamps, np.float64)
+    pr = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if p.ndim != 3 or p.shape[1:] != (4, 4) or ts.shape != (p.shape[0],):
+        raise ValueError(f"refine_reference: expected poses [S, 4, 4] and timestamps [S], saw {p.shape} and {ts.shape}")
+    if pr.size and (pr.min() < 0 or pr.max() >= p.shape[0]):
+        raise ValueError(f"refine_reference: scan ids must lie in 0..{p.shape[0] - 1}, saw {pr.min()}..{pr.max()}")
+    cache: dict[int, np.ndarray] = {}
+
+    def structure(i):
+        if i not in cache:
+            cache[i] = structure_xy(points(i), cell, min_extent)
+        return cache[i]
+
+    c = pr.shape[0]
+    out = {"T": np.zeros((c, 4, 4)), "T_ground_truth": np.zeros((c, 4, 4)), "fitness": np.zeros(c),
+           "fitness_ground_truth": np.zeros(c), "determined": np.zeros(c, bool), "runner_up": np.zeros(c)}
+    for n, (q, k) in enumerate(pr):
+        a = _submap(int(q), p, ts, structure, window)
+        b = _submap(int(k), p, ts, structure, window)
+        t0 = _se2_of(np.linalg.solve(p[q], p[k]))
+        if a.shape[0] < 10 or b.shape[0] < 10:
+            t, ratio, det = t0, 1.0, False
+        else:
+            t_best, score, rows, (dx, dy, dyaw) = _correlate(a, b, t0, search, search_deg, res, yaw_step_deg)
+            away = None  # the best score of a shift farther than `distinct` from the best (none: cannot tell)
+            for yaw_r, gx, gy, sc in rows:
+                far = np.hypot(gx - dx, gy - dy) > distinct
+                if far.any():
+                    away = max(away or 0.0, float(sc[far].max()))
+            ratio = away / score if (score > 0 and away is not None) else 1.0
+            det = ratio < ambiguity
+            t = _icp_se2(a, b, t_best)
+        for name, m in (("T", t), ("T_ground_truth", t0)):
+            out[name][n] = np.eye(4)
+            out[name][n][:2, :2] = m[:2, :2]
+            out[name][n][:2, 3] = m[:2, 2]
+        out["fitness"][n] = _fitness(a, b, t, max_dist)
+        out["fitness_ground_truth"][n] = _fitness(a, b, t0, max_dist)
+        out["determined"][n] = det
+        out["runner_up"][n] = ratio
+        if progress is not None:
+            progress(n + 1, c)
+    return out
+
+
+def planar_errors(t_est, t_ref) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal errors of transforms against references: |(x, y) - (x, y)_ref| metres and the
+    heading difference in degrees, [C] each. Args: t_est, t_ref [C, 4, 4]."""
+    a = np.asarray(t_est, np.float64).reshape(-1, 4, 4)
+    b = np.asarray(t_ref, np.float64).reshape(-1, 4, 4)
+    te = np.linalg.norm(a[:, :2, 3] - b[:, :2, 3], axis=1)
+    yaw = np.arctan2(a[:, 1, 0], a[:, 0, 0]) - np.arctan2(b[:, 1, 0], b[:, 0, 0])
+    return te, np.degrees(np.abs(np.angle(np.exp(1j * yaw))))
