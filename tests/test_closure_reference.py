@@ -159,3 +159,36 @@ def test_bad_input():
         structure_xy(np.zeros((5, 2)))
     empty = refine_reference(np.zeros((0, 2), int), gt, ts, lambda i: scans[i])
     assert empty["T"].shape == (0, 4, 4)
+
+
+# ----------------------------------------------------------------------------- the index's own search
+def test_grid_search_escapes_a_repeating_pattern():
+    """registration.grid_search then ICP on two single scans of the periodic road: the true
+    transform, where ICP alone from the same start settles a period (1.5 m) away."""
+    from geoadapt_jax.registration import grid_search, refine_icp
+
+    true, _, _, scans = _two_passes(_periodic_world, offset=(0.0, 0.0, 0.0))
+    q, k = 52, 12
+    want = np.linalg.solve(true[q], true[k])
+    start = _pose(1.0, 0.1, np.deg2rad(0.8)) @ want  # 1 m along the road and a little heading off
+    a, b = scans[q][:, :3], scans[k][:, :3]
+    ma, mb = np.ones(len(a), bool), np.ones(len(b), bool)
+    t, fit = grid_search(start, a, ma, b, mb, search=1.5, step=0.2, max_dist=0.3)
+    t = refine_icp(t, a, ma, b, mb, 0.5)
+    te, re = planar_errors(t[None], want[None])
+    assert te[0] < 0.05 and re[0] < 0.2 and fit > 0.5
+    t0 = refine_icp(start, a, ma, b, mb, 0.5)  # control
+    te0, _ = planar_errors(t0[None], want[None])
+    assert te0[0] > 1.0
+    # Empty clouds: the start comes back, with no fitness.
+    t_e, f_e = grid_search(start, a, np.zeros(len(a), bool), b, mb)
+    np.testing.assert_array_equal(t_e, start)
+    assert f_e == 0.0
+
+
+def test_search_closures_bad_input():
+    from geoadapt_jax.index import search_closures
+
+    for kw in ({"search": 0.0}, {"search": float("nan")}, {"search_deg": -1.0}, {"step": 0.0}):
+        with pytest.raises(ValueError, match="search_closures: expected search > 0 m"):
+            search_closures(None, [], **kw)

@@ -64,7 +64,8 @@ def runs(two_runs, tmp_path_factory):
         base = ["index", "--checkpoint", str(two_runs["work"]), "--data", str(two_runs["dir"]), "--icp", "--verbose"] + LOOSE
         for name, extra in (("plain", []), ("scored", ["--poses", str(two_runs["poses"]), "--pr-curve", str(out / "pr.png"),
                                                         "--eval-json", str(out / "eval.json"),
-                                                        "--refine-reference"])):
+                                                        "--refine-reference"]),
+                            ("searched", ["--search", "1.5"])):
             events.append(("run", name))
             import contextlib
             import io
@@ -90,7 +91,7 @@ def test_poses_never_reach_a_decision(runs):
     assert [d.accepted for d in a.decisions()] == [d.accepted for d in b.decisions()]
     # Structurally: the folder is opened without poses for the stream, and the pose file only
     # after the last scan was queried.
-    scored = ev[ev.index(("run", "scored")):]
+    scored = ev[ev.index(("run", "scored")):ev.index(("run", "searched"))]
     with_poses = [i for i, e in enumerate(scored) if e[0] == "load" and e[1] is not None]
     queries = [i for i, e in enumerate(scored) if e[0] == "query"]
     assert with_poses and queries and min(with_poses) > max(queries)
@@ -199,3 +200,31 @@ def test_refine_reference_needs_poses(two_runs, capsys):
     assert cli.main(base + ["--poses", str(two_runs["poses"]), "--refine-reference", "--reference-window", "-1"]) == 2
     assert "--reference-window must be a number of seconds >= 0, saw -1.0" in capsys.readouterr().out
     assert not (two_runs["root"] / "x.g2o").exists()  # refused before any work
+
+
+def _g2o(path):
+    rows = [ln.split() for ln in path.read_text().splitlines()]
+    return [(int(r[1]), int(r[2])) for r in rows], np.array([[float(v) for v in r[3:6]] for r in rows])
+
+
+def test_search_moves_transforms_never_closures(runs):
+    """--search re-aligns each accepted closure on the stored clouds: the same closures, in the
+    same order, some with new transforms (finite, rigid)."""
+    out = runs["out"]
+    pairs, t = _g2o(out / "plain.g2o")
+    pairs_s, t_s = _g2o(out / "searched.g2o")
+    assert pairs_s == pairs and len(pairs) > 0
+    moved = np.linalg.norm(t_s - t, axis=1)
+    assert np.all(np.isfinite(t_s)) and np.any(moved > 0.05)  # the search changed something
+    quats = np.array([[float(v) for v in ln.split()[6:10]] for ln in (out / "searched.g2o").read_text().splitlines()])
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-6)
+    assert "re-aligned by a search within 1.5 m / 2 deg on the stored clouds, then ICP" in runs["said"]["searched"]
+    assert "re-aligned" not in runs["said"]["plain"]
+
+
+def test_search_needs_a_positive_distance(two_runs, capsys):
+    base = ["index", "--checkpoint", str(two_runs["work"]), "--data", str(two_runs["dir"]), "--out",
+            str(two_runs["root"] / "y.g2o")]
+    assert cli.main(base + ["--search", "0"]) == 2
+    assert "--search must be a distance in metres > 0, saw 0.0" in capsys.readouterr().out
+    assert not (two_runs["root"] / "y.g2o").exists()

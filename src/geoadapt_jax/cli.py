@@ -345,9 +345,12 @@ def _guards_text(g, reference=None) -> str:
 def cmd_index(args) -> int:
     from tqdm.auto import tqdm
 
-    from geoadapt_jax.index import LoopClosureIndex, best_per_query, write_g2o
+    from geoadapt_jax.index import LoopClosureIndex, best_per_query, search_closures, write_g2o
     from geoadapt_jax.registration import RegistrationConfig
 
+    if args.search is not None and not (np.isfinite(args.search) and args.search > 0):
+        _say(f"--search must be a distance in metres > 0, saw {args.search}")
+        return 2
     b = _bundle(args)
     # The index is fed from the pose-free view: nothing it decides can read ground truth.
     view = _load_data(args, with_poses=False).without_poses()
@@ -371,6 +374,10 @@ def cmd_index(args) -> int:
         idx.add_and_query(view.load(i), float(view.timestamps[i]))
     decisions = idx.decisions()
     closures = best_per_query([d.closure for d in decisions if d.accepted])
+    if args.search is not None:
+        bar = tqdm(total=len(closures), desc="search", unit="closure")
+        closures = search_closures(idx, closures, search=args.search, progress=lambda n, _: bar.update(n - bar.n))
+        bar.close()
     count = write_g2o(args.out, closures, sigma_t=args.sigma_t, sigma_r_deg=args.sigma_r)
     if args.save_index:
         idx.save(args.save_index)
@@ -387,7 +394,9 @@ def cmd_index(args) -> int:
             f"{ref[0]:.3f}, RMSE {ref[1]:.3f} m" if guards.needs_odometry else "")
          + f") [protocol: top-{args.top_k} by L2 excluding scans within {args.time_window} s, accepted at beta >= "
          f"{args.beta_threshold} and guards: {_guards_text(guards, ref)}; {args.features} local features"
-         f"{', ICP' if args.icp else ''}; no ground truth used]")
+         f"{', ICP' if args.icp else ''}"
+         + (f"; each closure re-aligned by a search within {args.search} m / 2 deg on the stored clouds, then ICP"
+            if args.search is not None else "") + "; no ground truth used]")
     by_guard = {}
     for d in rejected:
         for g in d.failed:
@@ -592,6 +601,10 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--features", choices=("model", "fpfh"), default="model")
     x.add_argument("--icp", action="store_true", help="refine the transforms of candidates at or above the measuring floor "
                                                      "with ICP (the fitness and RMSE guards then measure the refined one)")
+    x.add_argument("--search", type=float, default=None, metavar="METRES",
+                   help="re-align each accepted closure before writing it: a search within METRES m and 2 deg of its "
+                        "transform on the two stored clouds, then ICP (for roads whose structure repeats along them; "
+                        "changes the transforms, never which closures; default off)")
     x.add_argument("--sigma-t", type=float, default=0.2, help="metres, translation sigma of the g2o information")
     x.add_argument("--sigma-r", type=float, default=2.0, help="degrees, rotation sigma of the g2o information")
     x.add_argument("--save-index", default=None, help="also save the index to this folder")

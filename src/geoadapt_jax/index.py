@@ -77,7 +77,7 @@ from geoadapt_jax.checkpoints import Bundle, load_bundle, save_bundle
 from geoadapt_jax.data.preprocess import preprocess_scan
 from geoadapt_jax.models import embed
 from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, fit_transform, fpfh_features,
-                                       inlier_spread, refine_icp)
+                                       grid_search, inlier_spread, refine_icp)
 
 __all__ = [
     "Candidate",
@@ -91,6 +91,7 @@ __all__ = [
     "decide",
     "measure_candidates",
     "pair_reasons",
+    "search_closures",
     "verify_candidates",
     "write_g2o",
 ]
@@ -542,6 +543,43 @@ def best_per_query(closures: Sequence[LoopClosure]) -> list[LoopClosure]:
         if c.query_id not in best or c.beta > best[c.query_id].beta:
             best[c.query_id] = c
     return sorted(best.values(), key=lambda c: c.query_id)
+
+
+def search_closures(index: "LoopClosureIndex", closures: Sequence[LoopClosure], search: float = 1.5,
+                    search_deg: float = 2.0, step: float = 0.2, num_points: int = 512,
+                    progress=None) -> list[LoopClosure]:
+    """Re-align decided closures: a search around each transform on the two stored clouds, then ICP.
+
+    For roads whose structure repeats or barely changes along them, where ICP from the GCC's
+    transform can settle a repetition away: `registration.grid_search` within ``search`` metres
+    and ``search_deg`` degrees (fitness at one voxel of the bundle, ``num_points`` of the
+    candidate's points), then `registration.refine_icp` at the index's icp_max_dist. Changes the
+    transforms only, never which closures there are; fitness and rmse are re-measured for the new
+    transform. No poses are read.
+
+    Args:
+      index: the index whose stored clouds the closures join.
+      closures: decided closures (e.g. `best_per_query` of the accepted ones).
+      progress: optional callable(done, total).
+
+    Returns:
+      the closures, in order, with T_query_candidate, fitness and rmse replaced.
+    """
+    if not (np.isfinite(search) and search > 0 and np.isfinite(search_deg) and search_deg >= 0 and step > 0):
+        raise ValueError(f"search_closures: expected search > 0 m, search_deg >= 0, step > 0; saw {search}, {search_deg}, {step}")
+    vox = float(index.bundle.preprocess_cfg.voxel_size)
+    out = []
+    for n, c in enumerate(closures):
+        xa, ma = index.stored_cloud(c.query_id)
+        xb, mb = index.stored_cloud(c.candidate_id)
+        t, _ = grid_search(c.T_query_candidate, xa, ma, xb, mb, search=search, step=step, search_deg=search_deg,
+                           max_dist=vox, num_points=num_points, seed=int(c.query_id))
+        t = refine_icp(t, xa, ma, xb, mb, index.icp_max_dist)
+        fit, rmse = alignment_quality(t, xa, ma, xb, mb, index.icp_max_dist)
+        out.append(c._replace(T_query_candidate=t, fitness=fit, rmse=rmse))
+        if progress is not None:
+            progress(n + 1, len(closures))
+    return out
 
 
 # ----------------------------------------------------------------------------- storage

@@ -39,6 +39,7 @@ __all__ = [
     "correspondences",
     "estimate_relative_transform",
     "fit_transform",
+    "grid_search",
     "fpfh_features",
     "inlier_spread",
     "inlier_weights",
@@ -291,6 +292,54 @@ def refine_icp(t_ab, xyz_a, mask_a, xyz_b, mask_b, max_dist: float = 1.0, max_it
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=int(max_iters)),
     )
     return np.asarray(res.transformation, np.float64)
+
+
+def grid_search(t_ab, xyz_a, mask_a, xyz_b, mask_b, search: float = 1.5, step: float = 0.25,
+                search_deg: float = 2.0, yaw_step_deg: float = 0.5, max_dist: float = 0.4,
+                num_points: int = 256, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Host step: the best horizontal pose of cloud b on cloud a near ``t_ab``, by exhaustive search.
+
+    Every shift on a grid of ``step`` metres within ``search`` metres (in a's x, y) and every
+    heading change of ``yaw_step_deg`` within ``search_deg`` (about b's origin) is scored by its
+    fitness: the fraction of (a subsample of ``num_points`` of) b's points within ``max_dist`` of
+    a point of a. Unlike ICP it cannot stop in the nearest local optimum: along a road whose
+    structure repeats, ICP settles on the nearest repetition, the search on the best one within
+    reach. Follow it with `refine_icp` for centimetres.
+
+    Args:
+      t_ab: [4, 4] transform to search around (x_a = T x_b).
+      xyz_a, mask_a: [Na, 3] metres, [Na] bool; xyz_b, mask_b: [Nb, 3], [Nb] bool.
+
+    Returns:
+      (T [4, 4] float64 the best pose, its fitness); (t_ab, 0.0) when either cloud is empty.
+    """
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(xyz_a, np.float64)[np.asarray(mask_a, bool)]
+    b = np.asarray(xyz_b, np.float64)[np.asarray(mask_b, bool)]
+    t0 = np.asarray(t_ab, np.float64)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return t0, 0.0
+    if b.shape[0] > num_points:
+        b = b[np.random.default_rng(seed).choice(b.shape[0], num_points, replace=False)]
+    g = np.arange(-np.floor(search / step), np.floor(search / step) + 1) * step
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    keep = np.hypot(gx, gy) <= search + 1e-9
+    shifts = np.c_[gx[keep], gy[keep], np.zeros(int(keep.sum()))]
+    tree = cKDTree(a)
+    best_fit, best = -1.0, t0
+    for dyaw in np.deg2rad(np.arange(-search_deg, search_deg + 1e-9, yaw_step_deg)):
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        t = t0.copy()
+        t[:3, :3] = t0[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        bb = b @ t[:3, :3].T + t[:3, 3]
+        d, _ = tree.query((bb[None] + shifts[:, None]).reshape(-1, 3), distance_upper_bound=float(max_dist))
+        fit = np.isfinite(d).reshape(shifts.shape[0], -1).mean(axis=1)
+        k = int(np.argmax(fit))
+        if fit[k] > best_fit:
+            best_fit, best = float(fit[k]), t.copy()
+            best[:3, 3] += shifts[k]
+    return best, best_fit
 
 
 def fpfh_features(xyz, mask, radius: float = 2.5, normal_radius: float | None = None, max_nn: int = 64) -> np.ndarray:
