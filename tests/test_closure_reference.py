@@ -157,6 +157,8 @@ def test_bad_input():
         refine_reference([(1, 0)], gt, ts[:-1], lambda i: scans[i])
     with pytest.raises(ValueError, match=r"structure_xy: expected points \[N, >=3\], saw shape \(5, 2\)"):
         structure_xy(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match=r"expected window, search, search_deg >= 0 and res, yaw_step_deg > 0; saw -1"):
+        refine_reference([(1, 0)], gt, ts, lambda i: scans[i], window=-1.0)
     empty = refine_reference(np.zeros((0, 2), int), gt, ts, lambda i: scans[i])
     assert empty["T"].shape == (0, 4, 4)
 

@@ -316,8 +316,9 @@ def _submap(i, poses, timestamps, structure, window):
 def _correlate(a, b, t0, search, search_deg, res, yaw_step_deg):
     """Correlative search: the SE(2) pose near t0 that lands most of b's cells on a's.
 
-    Returns (t3 best, score best, score of the best pose farther than the peak's neighbourhood,
-    as (distance m, yaw deg, score) rows for the ambiguity test).
+    a, b: [Ma, 2], [Mb, 2] metres; t0: [3, 3]. Returns (t3 best [3, 3], its score (the fraction of
+    b on a's occupied cells), rows: one (heading change, shifts x [K], shifts y [K], scores [K])
+    per heading searched, for the ambiguity test, (dx, dy, dyaw) of the best).
     """
     yaws = np.deg2rad(np.arange(-search_deg, search_deg + 1e-9, yaw_step_deg))
     pad = int(np.ceil(search / res)) + 1
@@ -420,6 +421,9 @@ def refine_reference(pairs, poses, timestamps, points: Callable[[int], np.ndarra
     pr = np.asarray(pairs, np.int64).reshape(-1, 2)
     if p.ndim != 3 or p.shape[1:] != (4, 4) or ts.shape != (p.shape[0],):
         raise ValueError(f"refine_reference: expected poses [S, 4, 4] and timestamps [S], saw {p.shape} and {ts.shape}")
+    if not (np.isfinite(window) and window >= 0 and search >= 0 and search_deg >= 0 and res > 0 and yaw_step_deg > 0):
+        raise ValueError(f"refine_reference: expected window, search, search_deg >= 0 and res, yaw_step_deg > 0; saw "
+                         f"{window}, {search}, {search_deg}, {res}, {yaw_step_deg}")
     if pr.size and (pr.min() < 0 or pr.max() >= p.shape[0]):
         raise ValueError(f"refine_reference: scan ids must lie in 0..{p.shape[0] - 1}, saw {pr.min()}..{pr.max()}")
     cache: dict[int, np.ndarray] = {}

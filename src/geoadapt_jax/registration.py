@@ -18,8 +18,9 @@ most confident ones; every other weight is 0. Inliers of a true match form one l
 consistent cluster, which the eigenvector concentrates on, so outliers fall well below half of
 its maximum.
 
-Everything jitted here is pure and works on fixed shapes with masks; ``refine_icp`` is the one
-host step (open3d point-to-point ICP) for callers that want centimetres.
+Everything jitted here is pure and works on fixed shapes with masks; the host steps are
+``refine_icp`` (open3d point-to-point ICP, for callers that want centimetres), ``grid_search``
+(an exhaustive search around a transform, for structure that repeats) and ``alignment_quality``.
 """
 
 from __future__ import annotations
