@@ -21,12 +21,10 @@ def _pose(x, y, yaw):
 
 
 def _columns(xy, rng):
-    """Vertical structure at world xy: each column as points from z=-1.5 to 0.5 m, plus flat ground."""
+    """Vertical structure at world xy: each column as points from z=-1.5 to 0.5 m."""
     z = np.linspace(-1.5, 0.5, 5)
     cols = np.repeat(xy, z.size, axis=0)
-    cols = np.c_[cols, np.tile(z, xy.shape[0])]
-    g = rng.uniform(-60, 160, (6000, 2))
-    return np.r_[cols, np.c_[g, np.full(g.shape[0], -1.7)]]
+    return np.c_[cols, np.tile(z, xy.shape[0])]
 
 
 def _rich_world(rng):
@@ -49,11 +47,13 @@ def _corridor_world(rng):
 
 
 def _scans(world, poses, rng, reach=30.0):
+    """Each scan: the structure within reach, and flat ground sampled afresh (as a LiDAR does)."""
     out = []
     for p in poses:
         local = (world[:, :3] - p[:3, 3]) @ p[:3, :3]
         keep = np.linalg.norm(local[:, :2], axis=1) < reach
-        out.append(local[keep] + rng.normal(0, 0.01, (int(keep.sum()), 3)))
+        ground = np.c_[rng.uniform(-reach, reach, (1500, 2)), np.full(1500, -1.7)]
+        out.append(np.r_[local[keep] + rng.normal(0, 0.01, (int(keep.sum()), 3)), ground])
     return out
 
 
@@ -178,7 +178,10 @@ def test_grid_search_escapes_a_repeating_pattern():
     t, fit = grid_search(start, a, ma, b, mb, search=1.5, step=0.2, max_dist=0.3)
     t = refine_icp(t, a, ma, b, mb, 0.5)
     te, re = planar_errors(t[None], want[None])
-    assert te[0] < 0.05 and re[0] < 0.2 and fit > 0.5
+    assert te[0] < 0.05 and re[0] < 0.2
+    from geoadapt_jax.registration import alignment_quality
+
+    assert fit > alignment_quality(start, a, ma, b, mb, 0.3)[0]  # the search's pose aligns more than the start
     t0 = refine_icp(start, a, ma, b, mb, 0.5)  # control
     te0, _ = planar_errors(t0[None], want[None])
     assert te0[0] > 1.0
@@ -194,3 +197,42 @@ def test_search_closures_bad_input():
     for kw in ({"search": 0.0}, {"search": float("nan")}, {"search_deg": -1.0}, {"step": 0.0}):
         with pytest.raises(ValueError, match="search_closures: expected search > 0 m"):
             search_closures(None, [], **kw)
+
+
+def test_shift_covariance_against_a_loop():
+    from geoadapt_jax.registration import shift_covariance
+
+    g = np.arange(-10, 11) * 0.1
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    shifts = np.c_[gx.ravel(), gy.ravel()]
+    fit = np.where((np.abs(shifts[:, 0] - 0.3) <= 0.6) & (np.abs(shifts[:, 1]) <= 0.1), 0.9, 0.5)
+    fit[np.flatnonzero((np.abs(shifts[:, 0] - 0.3) < 1e-9) & (np.abs(shifts[:, 1]) < 1e-9))] = 0.92  # the best
+    want = np.zeros((2, 2))
+    best = np.array([0.3, 0.0])
+    near = [s for s, f in zip(shifts, fit) if f >= 0.95 * 0.92]
+    for s in near:
+        want += np.outer(s - best, s - best) / len(near)
+    np.testing.assert_allclose(shift_covariance(shifts, fit, 0.95), want, atol=1e-12)
+    assert want[0, 0] > 10 * want[1, 1]  # a ridge along x
+    with pytest.raises(ValueError, match=r"shift_covariance: expected shifts \[K, 2\] and fitness \[K\]"):
+        shift_covariance(shifts, fit[:-1])
+
+
+def test_fitness_landscape_finds_the_corridor():
+    """The landscape of one scan on another slides along a featureless corridor, not across it; in
+    the rich world it does not slide (control)."""
+    from geoadapt_jax.registration import fitness_landscape, shift_covariance
+
+    for world, slides in ((_corridor_world, True), (_rich_world, False)):
+        true, _, _, scans = _two_passes(world, offset=(0.0, 0.0, 0.0))
+        q, k = 52, 12
+        t = np.linalg.solve(true[q], true[k])
+        a, b = scans[q][:, :3], scans[k][:, :3]
+        shifts, fit = fitness_landscape(t, a, np.ones(len(a), bool), b, np.ones(len(b), bool), search=2.0, step=0.2,
+                                        max_dist=0.3, num_points=512)
+        cov = shift_covariance(shifts, fit, 0.95)
+        sd = np.sqrt(np.diag(cov))
+        if slides:
+            assert sd[0] > 0.8 and sd[0] > 3 * sd[1], sd  # along x, the corridor's axis
+        else:
+            assert sd.max() < 0.3, sd

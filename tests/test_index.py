@@ -209,6 +209,37 @@ def test_write_g2o(tmp_path):
     assert np.count_nonzero(info - np.diag(np.diag(info))) == 0
 
 
+def test_write_g2o_with_a_translation_covariance(tmp_path):
+    """The x, y block is the inverse of each closure's covariance, its variances floored at sigma_t^2;
+    the rest of the information stays diagonal."""
+    t = np.eye(4)
+    cs = [index_lib.LoopClosure(12, 3, 50.0, 1.0, t, 0.99, 0.4, 30, 0.8), index_lib.LoopClosure(13, 4, 50.1, 1.1, t, 0.9,
+                                                                                                  0.4, 30, 0.8)]
+    a = np.deg2rad(30.0)
+    u = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    cov = np.stack([u @ np.diag([1.5 ** 2, 0.05 ** 2]) @ u.T, np.diag([0.01, 0.01])])  # a road at 30 deg; a point
+    path = tmp_path / "edges.g2o"
+    assert index_lib.write_g2o(path, cs, sigma_t=0.2, sigma_r_deg=1.0, translation_cov=cov) == 2
+    for line, want_xy in zip(path.read_text().splitlines(),
+                             [np.linalg.inv(u @ np.diag([1.5 ** 2, 0.2 ** 2]) @ u.T), np.eye(2) / 0.04]):
+        vals = np.array(line.split()[3:], float)
+        info = np.zeros((6, 6))
+        info[np.triu_indices(6)] = vals[7:]
+        info = info + np.triu(info, 1).T
+        np.testing.assert_allclose(info[:2, :2], want_xy, rtol=1e-7)
+        np.testing.assert_allclose(np.diag(info)[2:], [25.0] + [1 / np.deg2rad(1.0) ** 2] * 3)
+        assert np.count_nonzero(info[2:, :2]) == 0 and np.all(np.linalg.eigvalsh(info) > 0)
+    # The first edge: weak along the road (1.5 m), as sure as sigma_t across it.
+    vals = np.array(path.read_text().splitlines()[0].split()[3:], float)
+    info = np.zeros((6, 6))
+    info[np.triu_indices(6)] = vals[7:]
+    info = info + np.triu(info, 1).T
+    along, across = u[:, 0], u[:, 1]
+    np.testing.assert_allclose([along @ info[:2, :2] @ along, across @ info[:2, :2] @ across], [1 / 1.5 ** 2, 25.0])
+    with pytest.raises(ValueError, match=r"expected a finite translation_cov \[2, 2, 2\], saw \(1, 2, 2\)"):
+        index_lib.write_g2o(path, cs, translation_cov=cov[:1])
+
+
 def test_bad_inputs(bundle_dir):
     b = load_bundle(bundle_dir)
     idx = index_lib.LoopClosureIndex(b)

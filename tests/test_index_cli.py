@@ -65,7 +65,7 @@ def runs(two_runs, tmp_path_factory):
         for name, extra in (("plain", []), ("scored", ["--poses", str(two_runs["poses"]), "--pr-curve", str(out / "pr.png"),
                                                         "--eval-json", str(out / "eval.json"),
                                                         "--refine-reference"]),
-                            ("searched", ["--search", "1.5"])):
+                            ("searched", ["--search", "1.5", "--information", "landscape"])):
             events.append(("run", name))
             import contextlib
             import io
@@ -190,6 +190,12 @@ def test_refined_reference_on_exact_poses(runs, two_runs):
     said = runs["said"]["scored"]
     assert f"against the refined reference (horizontal part): {100 * ok.mean():.1f}% within 0.3 m" in said
     assert "never seeing the estimate" in said
+    assert "within the 95% ellipse of their edges' x, y information (fixed)" in said
+    el = ref["within_stated_ellipse"]
+    # Oracle: the fixed information says sigma_t = 0.2 m on x and y, so the ellipse is a circle.
+    err = est[:, :2, 3] - np.array(ref["T"])[:, :2, 3]
+    inside = np.sum(err ** 2, axis=1) / 0.04 <= 5.991
+    np.testing.assert_allclose(el["determined"], inside[det].mean())
 
 
 def test_refine_reference_needs_poses(two_runs, capsys):
@@ -219,6 +225,16 @@ def test_search_moves_transforms_never_closures(runs):
     quats = np.array([[float(v) for v in ln.split()[6:10]] for ln in (out / "searched.g2o").read_text().splitlines()])
     np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-6)
     assert "re-aligned by a search within 1.5 m / 2 deg on the stored clouds, then ICP" in runs["said"]["searched"]
+    # --information landscape: each x, y block its own, positive definite, never above sigma_t's 25.
+    info = []
+    for ln in (out / "searched.g2o").read_text().splitlines():
+        m = np.zeros((6, 6))
+        m[np.triu_indices(6)] = np.array(ln.split()[10:], float)
+        info.append(m + np.triu(m, 1).T)
+    info = np.array(info)
+    assert np.all(np.linalg.eigvalsh(info) > 0) and np.all(np.linalg.eigvalsh(info[:, :2, :2]) <= 25.0 + 1e-6)
+    assert len({round(float(x), 6) for x in info[:, 0, 0]}) > 1  # not one value for all
+    assert "x, y information from its own fitness landscape" in runs["said"]["searched"]
     assert "re-aligned" not in runs["said"]["plain"]
 
 

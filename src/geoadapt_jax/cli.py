@@ -345,7 +345,7 @@ def _guards_text(g, reference=None) -> str:
 def cmd_index(args) -> int:
     from tqdm.auto import tqdm
 
-    from geoadapt_jax.index import LoopClosureIndex, best_per_query, search_closures, write_g2o
+    from geoadapt_jax.index import LoopClosureIndex, best_per_query, closure_covariance, search_closures, write_g2o
     from geoadapt_jax.registration import RegistrationConfig
 
     if args.search is not None and not (np.isfinite(args.search) and args.search > 0):
@@ -378,7 +378,8 @@ def cmd_index(args) -> int:
         bar = tqdm(total=len(closures), desc="search", unit="closure")
         closures = search_closures(idx, closures, search=args.search, progress=lambda n, _: bar.update(n - bar.n))
         bar.close()
-    count = write_g2o(args.out, closures, sigma_t=args.sigma_t, sigma_r_deg=args.sigma_r)
+    cov = closure_covariance(idx, closures) if args.information == "landscape" else None
+    count = write_g2o(args.out, closures, sigma_t=args.sigma_t, sigma_r_deg=args.sigma_r, translation_cov=cov)
     if args.save_index:
         idx.save(args.save_index)
     rejected = [d for d in decisions if not d.accepted]
@@ -396,7 +397,10 @@ def cmd_index(args) -> int:
          f"{args.beta_threshold} and guards: {_guards_text(guards, ref)}; {args.features} local features"
          f"{', ICP' if args.icp else ''}"
          + (f"; each closure re-aligned by a search within {args.search} m / 2 deg on the stored clouds, then ICP"
-            if args.search is not None else "") + "; no ground truth used]")
+            if args.search is not None else "")
+         + ("; each edge's x, y information from its own fitness landscape (floor sigma_t)"
+            if args.information == "landscape" else f"; information {args.sigma_t} m / {args.sigma_r} deg for every edge")
+         + "; no ground truth used]")
     by_guard = {}
     for d in rejected:
         for g in d.failed:
@@ -404,11 +408,11 @@ def cmd_index(args) -> int:
     if by_guard:
         _say("rejections by guard (a candidate may fail several): " + ", ".join(f"{g} {n}" for g, n in sorted(by_guard.items())))
     if args.poses:
-        _score_index(args, idx, view, closures, decisions)
+        _score_index(args, idx, view, closures, decisions, cov)
     return 0
 
 
-def _score_index(args, idx, view, closures, decisions) -> None:
+def _score_index(args, idx, view, closures, decisions, cov=None) -> None:
     """Evaluation after every decision is made: the poses are read here and only here."""
     from geoadapt_jax import atomic
     from geoadapt_jax.closure_eval import (closure_errors, ground_truth_check, plot_pr_curves, pr_curve, revisit_queries,
@@ -448,7 +452,7 @@ def _score_index(args, idx, view, closures, decisions) -> None:
              f"with the ground truth's (median fitness {check['fitness_estimate_median']:.3f} vs "
              f"{check['fitness_ground_truth_median']:.3f}) [protocol: x, y, yaw of both transforms, clouds flattened, "
              f"inliers within 0.3 m]")
-    refined = _score_refined(args, closures, dist_c, poses, ts, ds) if args.refine_reference else None
+    refined = _score_refined(args, closures, dist_c, poses, ts, ds, cov) if args.refine_reference else None
     # What each guard did: the candidates it rejected, by ground-truth distance.
     per_guard = {}
     dist, _, _ = closure_errors([d.closure for d in decisions], poses, horizontal=hz)
@@ -484,13 +488,15 @@ def _score_index(args, idx, view, closures, decisions) -> None:
         atomic.write_json(args.eval_json, report, indent=1)
 
 
-def _score_refined(args, closures, dist, poses, ts, ds) -> dict:
-    """The true closures' horizontal errors against the refined reference (closure_eval.refine_reference)."""
+def _score_refined(args, closures, dist, poses, ts, ds, cov=None) -> dict:
+    """The true closures' horizontal errors against the refined reference (closure_eval.refine_reference),
+    and how many lie within the 95% ellipse of the x, y information their edges state."""
     from tqdm.auto import tqdm
 
     from geoadapt_jax.closure_eval import planar_errors, refine_reference
 
-    true = [c for c, d in zip(closures, dist) if d <= args.radius]
+    is_true = np.asarray(dist) <= args.radius
+    true = [c for c, t in zip(closures, is_true) if t]
     bar = tqdm(total=len(true), desc="reference", unit="pair")
     ref = refine_reference([(c.query_id, c.candidate_id) for c in true], poses, ts, lambda i: ds.load(i)[:, :3],
                            window=args.reference_window, progress=lambda n, _: bar.update(n - bar.n))
@@ -507,6 +513,12 @@ def _score_refined(args, closures, dist, poses, ts, ds) -> dict:
         return {"closures": n, "accurate": int(ok[m].sum()), "frac_accurate": float(ok[m].mean()) if n else float("nan"),
                 "t_err_median": pct(te, 50), "t_err_p90": pct(te, 90), "r_err_median": pct(re, 50), "r_err_p90": pct(re, 90)}
 
+    # The edges' stated x, y covariance (write_g2o's: sigma_t^2 or the landscape's, floored at it).
+    stated = np.tile(np.eye(2) * args.sigma_t ** 2, (len(true), 1, 1)) if cov is None else np.asarray(cov)[is_true]
+    w, u = np.linalg.eigh(stated) if len(true) else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    inv = np.einsum("nij,nj,nkj->nik", u, 1.0 / np.maximum(w, args.sigma_t ** 2), u)
+    err = est[:, :2, 3] - ref["T"][:, :2, 3]
+    inside = np.einsum("ni,nij,nj->n", err, inv, err) <= 5.991  # chi-square, 2 dof, 95%
     allm = np.ones(len(true), bool)
     out = {"all": stats(allm), "determined": stats(det), "undetermined": stats(~det),
            "reference_moved_median": float(np.median(moved)) if len(true) else float("nan"),
@@ -516,7 +528,10 @@ def _score_refined(args, closures, dist, poses, ts, ds) -> dict:
            "window": args.reference_window,
            "pairs": [[int(c.query_id), int(c.candidate_id)] for c in true], "determined_mask": det.tolist(),
            "T": ref["T"].tolist(),
-           "t_err": te.tolist(), "r_err": re.tolist()}
+           "t_err": te.tolist(), "r_err": re.tolist(),
+           "within_stated_ellipse": {"determined": float(inside[det].mean()) if det.any() else float("nan"),
+                                     "undetermined": float(inside[~det].mean()) if (~det).any() else float("nan"),
+                                     "information": args.information}}
     a, d, u = out["all"], out["determined"], out["undetermined"]
     _say(f"true closures against the refined reference (horizontal part): {100 * a['frac_accurate']:.1f}% within 0.3 m and "
          f"2 deg ({a['accurate']} of {a['closures']}), translation error median {a['t_err_median']:.3f} m, p90 "
@@ -529,6 +544,12 @@ def _score_refined(args, closures, dist, poses, ts, ds) -> dict:
          f"poses' transform then ICP, never seeing the estimate; the reference moved the poses' transform by a median "
          f"{out['reference_moved_median']:.3f} m (p90 {out['reference_moved_p90']:.3f} m) and raised the submaps' "
          f"fitness from {out['fitness_ground_truth_median']:.3f} to {out['fitness_median']:.3f}]")
+    el = out["within_stated_ellipse"]
+    if len(true):
+        _say(f"true closures within the 95% ellipse of their edges' x, y information ({args.information}): "
+             f"{100 * el['determined']:.1f}% where the reference is determined"
+             + (f", {100 * el['undetermined']:.1f}% where it is not" if (~det).any() else "")
+             + " [protocol: error against the refined reference, chi-square 2 dof]")
     return out
 
 
@@ -605,6 +626,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-align each accepted closure before writing it: a search within METRES m and 2 deg of its "
                         "transform on the two stored clouds, then ICP (for roads whose structure repeats along them; "
                         "changes the transforms, never which closures; default off)")
+    x.add_argument("--information", choices=("fixed", "landscape"), default="fixed",
+                   help="fixed: every edge's information from --sigma-t / --sigma-r; landscape: its x, y block from how "
+                        "far the closure slides on its stored clouds at almost no cost in fitness (long along a road that "
+                        "looks the same along itself), floored at --sigma-t")
     x.add_argument("--sigma-t", type=float, default=0.2, help="metres, translation sigma of the g2o information")
     x.add_argument("--sigma-r", type=float, default=2.0, help="degrees, rotation sigma of the g2o information")
     x.add_argument("--save-index", default=None, help="also save the index to this folder")

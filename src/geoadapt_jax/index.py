@@ -76,8 +76,8 @@ from geoadapt_jax import gcc as gcc_lib
 from geoadapt_jax.checkpoints import Bundle, load_bundle, save_bundle
 from geoadapt_jax.data.preprocess import preprocess_scan
 from geoadapt_jax.models import embed
-from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, fit_transform, fpfh_features,
-                                       grid_search, inlier_spread, refine_icp)
+from geoadapt_jax.registration import (RegistrationConfig, alignment_quality, fit_transform, fitness_landscape,
+                                       fpfh_features, grid_search, inlier_spread, refine_icp, shift_covariance)
 
 __all__ = [
     "Candidate",
@@ -88,6 +88,7 @@ __all__ = [
     "LoopClosureIndex",
     "Odometry",
     "best_per_query",
+    "closure_covariance",
     "decide",
     "measure_candidates",
     "pair_reasons",
@@ -582,6 +583,27 @@ def search_closures(index: "LoopClosureIndex", closures: Sequence[LoopClosure], 
     return out
 
 
+def closure_covariance(index: "LoopClosureIndex", closures: Sequence[LoopClosure], search: float = 2.0,
+                       step: float = 0.2, kappa: float = 0.95, num_points: int = 512) -> np.ndarray:
+    """How far each closure can slide across the ground at almost no cost: [C, 2, 2] metres^2.
+
+    `registration.fitness_landscape` around the closure's transform on the two stored clouds
+    (fitness at one voxel of the bundle, shifts within ``search`` m on a ``step`` m grid), and
+    `registration.shift_covariance` of the shifts within ``kappa`` of the best, in the query's
+    x, y. On a road whose clouds look the same along it the covariance is long along the road;
+    `write_g2o(translation_cov=...)` turns it into the edge's information. No poses are read.
+    """
+    vox = float(index.bundle.preprocess_cfg.voxel_size)
+    out = np.zeros((len(closures), 2, 2))
+    for n, c in enumerate(closures):
+        xa, ma = index.stored_cloud(c.query_id)
+        xb, mb = index.stored_cloud(c.candidate_id)
+        shifts, fit = fitness_landscape(c.T_query_candidate, xa, ma, xb, mb, search=search, step=step, max_dist=vox,
+                                        num_points=num_points, seed=int(c.query_id))
+        out[n] = shift_covariance(shifts, fit, kappa) if fit.max() > 0 else np.eye(2) * search ** 2
+    return out
+
+
 # ----------------------------------------------------------------------------- storage
 class _Store:
     """Growable host arrays (capacity doubles when full)."""
@@ -1021,21 +1043,34 @@ def _record(query_id: int, query_timestamp: float, c: Candidate) -> LoopClosure:
                        c.num_inliers, c.l2, c.inlier_spread, c.fitness, c.rmse)
 
 
-def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma_r_deg: float = 2.0) -> int:
+def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma_r_deg: float = 2.0,
+              translation_cov=None) -> int:
     """Write loop closures as g2o edges, one line each (atomically); returns the number written.
 
     Line: ``EDGE_SE3:QUAT id_a id_b x y z qx qy qz qw`` + the 21 upper-triangle entries of the
     6x6 information matrix (order x, y, z, roll, pitch, yaw), with id_a = the query (newer)
     scan, id_b = the candidate, and the measurement = pose of b in a's frame
     (T_query_candidate), the g2o convention for an edge a -> b. The information is diagonal,
-    1/sigma_t^2 on translation (metres) and 1/sigma_r^2 on rotation (radians).
+    1/sigma_t^2 on translation (metres) and 1/sigma_r^2 on rotation (radians); with
+    ``translation_cov`` [C, 2, 2] (e.g. `closure_covariance`) its x, y block is instead the
+    inverse of each closure's covariance with every principal variance raised to at least
+    sigma_t^2.
     """
     from scipy.spatial.transform import Rotation
 
     info = np.diag([1.0 / sigma_t ** 2] * 3 + [1.0 / np.deg2rad(sigma_r_deg) ** 2] * 3)
     upper = info[np.triu_indices(6)]
+    if translation_cov is not None:
+        cov = np.asarray(translation_cov, np.float64)
+        if cov.shape != (len(closures), 2, 2) or not np.all(np.isfinite(cov)):
+            raise ValueError(f"write_g2o: expected a finite translation_cov [{len(closures)}, 2, 2], saw {cov.shape}")
     lines = []
-    for c in closures:
+    for i, c in enumerate(closures):
+        if translation_cov is not None:
+            w, u = np.linalg.eigh(0.5 * (cov[i] + cov[i].T))
+            e = info.copy()
+            e[:2, :2] = (u / np.maximum(w, sigma_t ** 2)) @ u.T
+            upper = e[np.triu_indices(6)]
         t = np.asarray(c.T_query_candidate, np.float64)
         q = Rotation.from_matrix(t[:3, :3]).as_quat()  # x, y, z, w
         vals = list(t[:3, 3]) + list(q) + list(upper)

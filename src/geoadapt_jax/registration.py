@@ -40,11 +40,13 @@ __all__ = [
     "correspondences",
     "estimate_relative_transform",
     "fit_transform",
+    "fitness_landscape",
     "grid_search",
     "fpfh_features",
     "inlier_spread",
     "inlier_weights",
     "refine_icp",
+    "shift_covariance",
     "weighted_kabsch",
 ]
 
@@ -295,17 +297,63 @@ def refine_icp(t_ab, xyz_a, mask_a, xyz_b, mask_b, max_dist: float = 1.0, max_it
     return np.asarray(res.transformation, np.float64)
 
 
+def fitness_landscape(t_ab, xyz_a, mask_a, xyz_b, mask_b, search: float = 1.5, step: float = 0.25,
+                      max_dist: float = 0.4, num_points: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Host step: the fitness of cloud b on cloud a under ``t_ab`` shifted across the ground.
+
+    Every shift on a grid of ``step`` metres within ``search`` metres (in a's x, y) is scored by
+    the fraction of (a subsample of ``num_points`` of) b's points within ``max_dist`` of a point
+    of a. A well-held alignment has one narrow peak; one along a road that looks the same along
+    itself a ridge.
+
+    Args:
+      t_ab: [4, 4] transform (x_a = T x_b).
+      xyz_a, mask_a: [Na, 3] metres, [Na] bool; xyz_b, mask_b: [Nb, 3], [Nb] bool.
+
+    Returns:
+      shifts [K, 2] metres, fitness [K] in [0, 1] (all zero when either cloud is empty).
+    """
+    from scipy.spatial import cKDTree
+
+    g = np.arange(-np.floor(search / step), np.floor(search / step) + 1) * step
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    keep = np.hypot(gx, gy) <= search + 1e-9
+    shifts = np.c_[gx[keep], gy[keep]]
+    a = np.asarray(xyz_a, np.float64)[np.asarray(mask_a, bool)]
+    b = np.asarray(xyz_b, np.float64)[np.asarray(mask_b, bool)]
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return shifts, np.zeros(shifts.shape[0])
+    if b.shape[0] > num_points:
+        b = b[np.random.default_rng(seed).choice(b.shape[0], num_points, replace=False)]
+    t = np.asarray(t_ab, np.float64)
+    bb = b @ t[:3, :3].T + t[:3, 3]
+    off = np.c_[shifts, np.zeros(shifts.shape[0])]
+    d, _ = cKDTree(a).query((bb[None] + off[:, None]).reshape(-1, 3), distance_upper_bound=float(max_dist))
+    return shifts, np.isfinite(d).reshape(shifts.shape[0], -1).mean(axis=1)
+
+
+def shift_covariance(shifts, fitness, kappa: float = 0.95) -> np.ndarray:
+    """[2, 2] second moment (metres^2), about the best shift, of the shifts that score at least
+    ``kappa`` x the best: how far the alignment can slide, and in which direction, at almost no
+    cost in fitness. Args: shifts [K, 2], fitness [K] (`fitness_landscape`)."""
+    s = np.asarray(shifts, np.float64)
+    f = np.asarray(fitness, np.float64)
+    if s.ndim != 2 or s.shape[1] != 2 or f.shape != (s.shape[0],) or s.shape[0] == 0:
+        raise ValueError(f"shift_covariance: expected shifts [K, 2] and fitness [K], saw {s.shape} and {f.shape}")
+    near = s[f >= kappa * f.max()] - s[int(np.argmax(f))]
+    return near.T @ near / near.shape[0]
+
+
 def grid_search(t_ab, xyz_a, mask_a, xyz_b, mask_b, search: float = 1.5, step: float = 0.25,
                 search_deg: float = 2.0, yaw_step_deg: float = 0.5, max_dist: float = 0.4,
                 num_points: int = 256, seed: int = 0) -> tuple[np.ndarray, float]:
     """Host step: the best horizontal pose of cloud b on cloud a near ``t_ab``, by exhaustive search.
 
-    Every shift on a grid of ``step`` metres within ``search`` metres (in a's x, y) and every
-    heading change of ``yaw_step_deg`` within ``search_deg`` (about b's origin) is scored by its
-    fitness: the fraction of (a subsample of ``num_points`` of) b's points within ``max_dist`` of
-    a point of a. Unlike ICP it cannot stop in the nearest local optimum: along a road whose
-    structure repeats, ICP settles on the nearest repetition, the search on the best one within
-    reach. Follow it with `refine_icp` for centimetres.
+    Every shift of `fitness_landscape` (``step`` metres, within ``search``) at every heading
+    change of ``yaw_step_deg`` within ``search_deg`` (about b's origin) is scored by its fitness.
+    Unlike ICP it cannot stop in the nearest local optimum: along a road whose structure repeats,
+    ICP settles on the nearest repetition, the search on the best one within reach. Follow it
+    with `refine_icp` for centimetres.
 
     Args:
       t_ab: [4, 4] transform to search around (x_a = T x_b).
@@ -314,32 +362,19 @@ def grid_search(t_ab, xyz_a, mask_a, xyz_b, mask_b, search: float = 1.5, step: f
     Returns:
       (T [4, 4] float64 the best pose, its fitness); (t_ab, 0.0) when either cloud is empty.
     """
-    from scipy.spatial import cKDTree
-
-    a = np.asarray(xyz_a, np.float64)[np.asarray(mask_a, bool)]
-    b = np.asarray(xyz_b, np.float64)[np.asarray(mask_b, bool)]
     t0 = np.asarray(t_ab, np.float64)
-    if a.shape[0] == 0 or b.shape[0] == 0:
+    if not np.any(mask_a) or not np.any(mask_b):
         return t0, 0.0
-    if b.shape[0] > num_points:
-        b = b[np.random.default_rng(seed).choice(b.shape[0], num_points, replace=False)]
-    g = np.arange(-np.floor(search / step), np.floor(search / step) + 1) * step
-    gx, gy = np.meshgrid(g, g, indexing="ij")
-    keep = np.hypot(gx, gy) <= search + 1e-9
-    shifts = np.c_[gx[keep], gy[keep], np.zeros(int(keep.sum()))]
-    tree = cKDTree(a)
     best_fit, best = -1.0, t0
     for dyaw in np.deg2rad(np.arange(-search_deg, search_deg + 1e-9, yaw_step_deg)):
         c, s = np.cos(dyaw), np.sin(dyaw)
         t = t0.copy()
         t[:3, :3] = t0[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        bb = b @ t[:3, :3].T + t[:3, 3]
-        d, _ = tree.query((bb[None] + shifts[:, None]).reshape(-1, 3), distance_upper_bound=float(max_dist))
-        fit = np.isfinite(d).reshape(shifts.shape[0], -1).mean(axis=1)
+        shifts, fit = fitness_landscape(t, xyz_a, mask_a, xyz_b, mask_b, search, step, max_dist, num_points, seed)
         k = int(np.argmax(fit))
         if fit[k] > best_fit:
             best_fit, best = float(fit[k]), t.copy()
-            best[:3, 3] += shifts[k]
+            best[:2, 3] += shifts[k]
     return best, best_fit
 
 
