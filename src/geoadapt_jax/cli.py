@@ -494,6 +494,7 @@ def _score_refined(args, closures, dist, poses, ts, ds, cov=None) -> dict:
     from tqdm.auto import tqdm
 
     from geoadapt_jax.closure_eval import planar_errors, refine_reference
+    from geoadapt_jax.index import translation_information
 
     is_true = np.asarray(dist) <= args.radius
     true = [c for c, t in zip(closures, is_true) if t]
@@ -515,8 +516,7 @@ def _score_refined(args, closures, dist, poses, ts, ds, cov=None) -> dict:
 
     # The edges' stated x, y covariance (write_g2o's: sigma_t^2 or the landscape's, floored at it).
     stated = np.tile(np.eye(2) * args.sigma_t ** 2, (len(true), 1, 1)) if cov is None else np.asarray(cov)[is_true]
-    w, u = np.linalg.eigh(stated) if len(true) else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
-    inv = np.einsum("nij,nj,nkj->nik", u, 1.0 / np.maximum(w, args.sigma_t ** 2), u)
+    inv = translation_information(stated, args.sigma_t)
     err = est[:, :2, 3] - ref["T"][:, :2, 3]
     inside = np.einsum("ni,nij,nj->n", err, inv, err) <= 5.991  # chi-square, 2 dof, 95%
     allm = np.ones(len(true), bool)

@@ -68,9 +68,7 @@ def closure_errors(closures: Sequence, poses, planar: bool = False,
     gt = np.linalg.inv(p[q]) @ p[k]
     dist = np.linalg.norm(p[q, : 2 if horizontal else 3, 3] - p[k, : 2 if horizontal else 3, 3], axis=1)
     if planar:
-        t_err = np.linalg.norm(t[:, :2, 3] - gt[:, :2, 3], axis=1)
-        yaw = np.arctan2(t[:, 1, 0], t[:, 0, 0]) - np.arctan2(gt[:, 1, 0], gt[:, 0, 0])
-        r_err = np.degrees(np.abs(np.angle(np.exp(1j * yaw))))
+        t_err, r_err = planar_errors(t, gt)
         return dist, t_err, r_err
     t_err = np.linalg.norm(t[:, :3, 3] - gt[:, :3, 3], axis=1)
     r_err = _rot_deg(np.swapaxes(t[:, :3, :3], 1, 2) @ gt[:, :3, :3])
@@ -295,6 +293,14 @@ def _se2_of(t4):
     return _se2(t4[0, 3], t4[1, 3], np.arctan2(t4[1, 0], t4[0, 0]))
 
 
+def _se3_of(t3):
+    """[3, 3] SE(2) -> [4, 4] (z, roll and pitch zero)."""
+    out = np.eye(4)
+    out[:2, :2] = t3[:2, :2]
+    out[:2, 3] = t3[:2, 2]
+    return out
+
+
 def _move(t3, xy):
     return xy @ t3[:2, :2].T + t3[:2, 2]
 
@@ -382,12 +388,12 @@ def _icp_se2(a, b, t, dists=(0.6, 0.4, 0.3, 0.2), iters=20):
 
 
 def _fitness(a, b, t, max_dist):
-    from scipy.spatial import cKDTree
+    """registration.alignment_quality's fitness of submap b on submap a ([M, 2]) under t [3, 3]."""
+    from geoadapt_jax.registration import alignment_quality
 
-    if a.shape[0] == 0 or b.shape[0] == 0:
-        return 0.0
-    d, _ = cKDTree(a).query(_move(t, b), distance_upper_bound=max_dist)
-    return float(np.isfinite(d).mean())
+    flat = lambda xy: np.c_[xy, np.zeros(xy.shape[0])]  # noqa: E731
+    return alignment_quality(_se3_of(t), flat(a), np.ones(a.shape[0], bool), flat(b), np.ones(b.shape[0], bool),
+                             max_dist)[0]
 
 
 def refine_reference(pairs, poses, timestamps, points: Callable[[int], np.ndarray], *, window: float = 1.0,
@@ -452,10 +458,7 @@ def refine_reference(pairs, poses, timestamps, points: Callable[[int], np.ndarra
             ratio = away / score if (score > 0 and away is not None) else 1.0
             det = ratio < ambiguity
             t = _icp_se2(a, b, t_best)
-        for name, m in (("T", t), ("T_ground_truth", t0)):
-            out[name][n] = np.eye(4)
-            out[name][n][:2, :2] = m[:2, :2]
-            out[name][n][:2, 3] = m[:2, 2]
+        out["T"][n], out["T_ground_truth"][n] = _se3_of(t), _se3_of(t0)
         out["fitness"][n] = _fitness(a, b, t, max_dist)
         out["fitness_ground_truth"][n] = _fitness(a, b, t0, max_dist)
         out["determined"][n] = det

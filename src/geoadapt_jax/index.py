@@ -93,6 +93,7 @@ __all__ = [
     "measure_candidates",
     "pair_reasons",
     "search_closures",
+    "translation_information",
     "verify_candidates",
     "write_g2o",
 ]
@@ -1043,6 +1044,14 @@ def _record(query_id: int, query_timestamp: float, c: Candidate) -> LoopClosure:
                        c.num_inliers, c.l2, c.inlier_spread, c.fitness, c.rmse)
 
 
+def translation_information(translation_cov, sigma_t: float) -> np.ndarray:
+    """[C, 2, 2] x, y information of edges: the inverse of each covariance [C, 2, 2] (metres^2)
+    with every principal variance raised to at least sigma_t^2 (what `write_g2o` writes)."""
+    cov = np.asarray(translation_cov, np.float64).reshape(-1, 2, 2)
+    w, u = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    return np.einsum("nij,nj,nkj->nik", u, 1.0 / np.maximum(w, sigma_t ** 2), u)
+
+
 def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma_r_deg: float = 2.0,
               translation_cov=None) -> int:
     """Write loop closures as g2o edges, one line each (atomically); returns the number written.
@@ -1064,12 +1073,12 @@ def write_g2o(path, closures: Sequence[LoopClosure], sigma_t: float = 0.2, sigma
         cov = np.asarray(translation_cov, np.float64)
         if cov.shape != (len(closures), 2, 2) or not np.all(np.isfinite(cov)):
             raise ValueError(f"write_g2o: expected a finite translation_cov [{len(closures)}, 2, 2], saw {cov.shape}")
+        xy_info = translation_information(cov, sigma_t)
     lines = []
     for i, c in enumerate(closures):
         if translation_cov is not None:
-            w, u = np.linalg.eigh(0.5 * (cov[i] + cov[i].T))
             e = info.copy()
-            e[:2, :2] = (u / np.maximum(w, sigma_t ** 2)) @ u.T
+            e[:2, :2] = xy_info[i]
             upper = e[np.triu_indices(6)]
         t = np.asarray(c.T_query_candidate, np.float64)
         q = Rotation.from_matrix(t[:3, :3]).as_quat()  # x, y, z, w
